@@ -1,0 +1,125 @@
+"""Shared helpers of the benchmark scripts: clip folders, result tables and JSON records."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "FRAMES_SUBDIRS",
+    "BenchmarkError",
+    "Column",
+    "clip_fps",
+    "find_frames_dir",
+    "format_table",
+    "jsonable",
+    "list_frames",
+    "run_info",
+    "write_json",
+]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+FRAMES_SUBDIRS = ("frames", "image_l")  # searched in this order; image_l is KITTI's left camera
+
+# A table column: (key in the row dict, header, format spec such as ".3f", or "" for str()).
+Column = tuple[str, str, str]
+
+
+class BenchmarkError(Exception):
+    """A user-facing error (bad clip folder, missing argument): printed without a traceback."""
+
+
+def list_frames(frames_dir: str | Path) -> list[str]:
+    """Sorted file names of the images (png / jpg) in frames_dir; the sort order is frame order."""
+    frames_dir = Path(frames_dir)
+    if not frames_dir.is_dir():
+        raise BenchmarkError(f"{frames_dir}: not a directory")
+    names = sorted(p.name for p in frames_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not names:
+        raise BenchmarkError(f"{frames_dir}: no {'/'.join(IMAGE_SUFFIXES)} frames")
+    return names
+
+
+def find_frames_dir(clip_dir: str | Path, frames_subdir: str | None = None) -> Path:
+    """The frames folder of a clip: clip_dir/frames_subdir, else the first of FRAMES_SUBDIRS."""
+    clip_dir = Path(clip_dir)
+    if not clip_dir.is_dir():
+        raise BenchmarkError(f"{clip_dir}: clip directory does not exist")
+    candidates = (frames_subdir,) if frames_subdir else FRAMES_SUBDIRS
+    for name in candidates:
+        if (clip_dir / name).is_dir():
+            return clip_dir / name
+    raise BenchmarkError(f"{clip_dir}: no frames folder (looked for {', '.join(candidates)})")
+
+
+def clip_fps(clip_dir: str | Path, fps: float | None = None) -> float:
+    """Frame rate of a clip: `fps` of clip_dir/intrinsics.json, else the given fallback."""
+    path = Path(clip_dir) / "intrinsics.json"
+    if path.is_file():
+        value = json.loads(path.read_text()).get("fps")
+        if value is not None:
+            return float(value)
+    if fps is None:
+        raise BenchmarkError(f"{clip_dir}: no 'fps' in intrinsics.json; pass --fps")
+    return float(fps)
+
+
+def _cell(value: Any, spec: str) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return format(value, spec) if spec else str(value)
+
+
+def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[Column]) -> str:
+    """A GitHub-markdown table of rows (dicts) with the given columns; None / NaN shown as '-'."""
+    header = [title for _, title, _ in columns]
+    body = [[_cell(row.get(key), spec) for key, _, spec in columns] for row in rows]
+    widths = [max(len(line[i]) for line in [header, *body]) for i in range(len(columns))]
+
+    def line(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
+    rule = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return "\n".join([line(header), rule, *(line(cells) for cells in body)])
+
+
+def jsonable(value: Any) -> Any:
+    """value with NaN / inf as None, tuples as lists and Paths as str, for strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def run_info(extra_versions: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Where and when a benchmark ran: command line, time (UTC), host, CPUs, versions."""
+    return {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        **({"versions": dict(extra_versions)} if extra_versions else {}),
+    }
+
+
+def write_json(path: str | Path, payload: Any, default: Callable[[Any], Any] | None = None) -> None:
+    """Write payload as strict, indented JSON (NaN -> null), creating parent folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        json.dumps(jsonable(payload), indent=2, allow_nan=False, default=default) + "\n"
+    )

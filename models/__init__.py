@@ -1,0 +1,1 @@
+"""PyTorch networks, losses and training (DATAP tracker, segmentation head, depth)."""

@@ -1,0 +1,1 @@
+"""Torch-free runtime: video I/O, window scheduling, ONNX sessions, pipeline and CLI."""

@@ -1,0 +1,1 @@
+"""Global structure from motion on point tracks (numpy, scipy, OpenCV only)."""

@@ -1,0 +1,382 @@
+"""Global bundle adjustment with `scipy.optimize.least_squares` and an analytic sparse Jacobian.
+
+Parameters: per free frame a rotation increment d_i (R_i = exp(d_i) R0_i, radians) and the
+cam_from_world translation t_i; per point its world position X_j; optionally the shared
+focal length f (fx = f, fy = f * fy0 / fx0) and the SIMPLE_RADIAL coefficient k1. The
+reference frame's pose is held fixed (the scale gauge stays free: the trust region copes).
+
+Residuals, per observation o of point j in frame i, are sqrt(w_o) * (pi(R_i X_j + t_i) - x_o)
+in pixels with
+
+    m = (x/z, y/z), d = 1 + k1 |m|^2, pi = (fx d m_x + cx, fy d m_y + cy)
+
+and a robust loss rho (scipy's `loss` with `f_scale` in pixels), so the cost is
+0.5 * sum_o f_scale^2 rho(|r_o|^2 / f_scale^2) -- the same as Ceres' 0.5 sum rho(s).
+After each solve, observations above `max_reproj_error_px` are dropped and it solves again.
+
+Jacobian blocks (x_c = R X + t camera point):
+    dr/dx_c = D_pi(m) @ [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
+    dx_c/dt = I,  dx_c/dX = R,  dx_c/dd = -[R X]_x J_l(d)      (left Jacobian of SO(3))
+    dr/df = (d m_x, a d m_y),   dr/dk1 = (fx |m|^2 m_x, fy |m|^2 m_y)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix, csr_matrix
+
+from sfm.geometry import skew, so3_exp, so3_left_jacobian
+from sfm.scene import Camera, Observations
+
+__all__ = ["LOSSES", "BundleAdjustmentOptions", "BundleAdjustmentResult", "BAProblem",
+           "bundle_adjust", "robust_cost"]
+
+logger = logging.getLogger(__name__)
+
+LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+
+
+@dataclass
+class BundleAdjustmentOptions:
+    """Global BA; the solver and loss are built from these when it runs."""
+
+    loss: str = "huber"
+    loss_scale_px: float = 1.0
+    refine_focal: bool = True
+    refine_k1: bool = False
+    #: hold every translation fixed (pure rotation: points act as directions)
+    fix_translations: bool = False
+    max_iterations: int = 100
+    function_tolerance: float = 1e-8
+    parameter_tolerance: float = 1e-8
+    gradient_tolerance: float = 1e-8
+    #: 'lsmr' (iterative, sparse) is the only trust-region solver scipy offers for sparse J
+    tr_solver: str = "lsmr"
+    #: LSMR iterations per trust-region step (None: scipy's default)
+    lsmr_max_iterations: int | None = None
+    #: drop observations above this reprojection error between solves
+    max_reproj_error_px: float = 4.0
+    #: solve-then-drop rounds (1 = a single solve, no dropping)
+    num_rounds: int = 3
+    #: points need this many observations to stay in the problem
+    min_track_length: int = 2
+    verbose: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class BundleAdjustmentResult:
+    """Result of `bundle_adjust`.
+
+    - R: [T, 3, 3], t: [T, 3] cam_from_world (unchanged for frames not in the problem).
+    - points: [N, 3] (unchanged for tracks not in the problem).
+    - camera: refined camera.
+    - obs_inlier: [M] bool, observations kept in the last round.
+    - initial_cost, final_cost: 0.5 * sum rho, of the last round's problem.
+    - num_evaluations: residual evaluations over all rounds; solve_time_s: least_squares time.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    points: np.ndarray
+    camera: Camera
+    obs_inlier: np.ndarray
+    initial_cost: float
+    final_cost: float
+    num_evaluations: int
+    solve_time_s: float
+    status: str = ""
+
+
+def robust_cost(residuals: np.ndarray, loss: str, scale: float) -> float:
+    """0.5 * sum rho over observations, as scipy's least_squares and Ceres define it.
+
+    Args:
+        residuals: [M, 2] pixel residuals (already weighted).
+        loss: one of LOSSES. scale: the loss scale in pixels.
+    Returns:
+        The cost (pixels^2).
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    s = np.sum(np.asarray(residuals, dtype=np.float64) ** 2, axis=-1) / scale**2
+    if loss == "linear":
+        rho = s
+    elif loss == "huber":
+        rho = np.where(s <= 1.0, s, 2.0 * np.sqrt(s) - 1.0)
+    elif loss == "soft_l1":
+        rho = 2.0 * (np.sqrt(1.0 + s) - 1.0)
+    elif loss == "cauchy":
+        rho = np.log1p(s)
+    else:
+        rho = np.arctan(s)
+    return float(0.5 * scale**2 * rho.sum())
+
+
+class BAProblem:
+    """Residuals and analytic sparse Jacobian of one BA problem.
+
+    Args:
+        R0: [T, 3, 3] cam_from_world rotations at which the increments are zero.
+        obs: M observations (frames must be in `frames`, tracks in `tracks`).
+        frames: [F] frames in the problem; root: a frame in it whose pose is fixed.
+        tracks: [P] point indices in the problem.
+        camera: initial camera; refine_focal / refine_k1 / fix_translations as in the options.
+    The parameter vector is [d (3F'), t (3F'), X (3P), f?, k1?] with F' = free frames.
+    """
+
+    def __init__(self, R0: np.ndarray, obs: Observations, frames: np.ndarray, root: int,
+                 tracks: np.ndarray, camera: Camera, refine_focal: bool, refine_k1: bool,
+                 fix_translations: bool = False):
+        self.R0 = R0
+        self.obs = obs
+        self.camera = camera
+        self.aspect = camera.fy / camera.fx
+        self.refine_focal = refine_focal
+        self.refine_k1 = refine_k1
+        self.fix_translations = fix_translations
+        T = R0.shape[0]
+        self.free_frames = np.array([f for f in frames if f != root], dtype=np.int64)
+        self.frame_col = np.full(T, -1, np.int64)
+        self.frame_col[self.free_frames] = np.arange(self.free_frames.size)
+        self.tracks = np.asarray(tracks, dtype=np.int64)
+        self.track_col = np.full(int(max(obs.track.max(initial=0), self.tracks.max(initial=0)))
+                                 + 1, -1, np.int64)
+        self.track_col[self.tracks] = np.arange(self.tracks.size)
+        F, P = self.free_frames.size, self.tracks.size
+        self.n_rot = 3 * F
+        self.n_trans = 0 if fix_translations else 3 * F
+        self.off_t = self.n_rot
+        self.off_X = self.n_rot + self.n_trans
+        self.off_f = self.off_X + 3 * P
+        self.off_k = self.off_f + (1 if refine_focal else 0)
+        self.n_params = self.off_k + (1 if refine_k1 else 0)
+        self.sqrt_w = np.sqrt(obs.weight)
+        self._build_pattern()
+
+    # --- parameter vector -------------------------------------------------------------
+    def pack(self, t: np.ndarray, X: np.ndarray, camera: Camera) -> np.ndarray:
+        x = np.zeros(self.n_params)
+        if self.n_trans:
+            x[self.off_t:self.off_X] = t[self.free_frames].ravel()
+        x[self.off_X:self.off_f] = X[self.tracks].ravel()
+        if self.refine_focal:
+            x[self.off_f] = camera.fx
+        if self.refine_k1:
+            x[self.off_k] = camera.k1
+        return x
+
+    def unpack(self, x: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                               float, float]:
+        """Rotations [T,3,3], translations [T,3], points [P,3], fx, k1 at x."""
+        F = self.free_frames.size
+        R = self.R0.copy()
+        d = x[:self.n_rot].reshape(F, 3)
+        R[self.free_frames] = so3_exp(d) @ self.R0[self.free_frames]
+        t = t0.copy()
+        if self.n_trans:
+            t[self.free_frames] = x[self.off_t:self.off_X].reshape(F, 3)
+        X = x[self.off_X:self.off_f].reshape(-1, 3)
+        fx = x[self.off_f] if self.refine_focal else self.camera.fx
+        k1 = x[self.off_k] if self.refine_k1 else self.camera.k1
+        return R, t, X, float(fx), float(k1)
+
+    # --- sparsity pattern -------------------------------------------------------------
+    def _build_pattern(self) -> None:
+        o = self.obs
+        M = len(o)
+        fc = self.frame_col[o.frame]
+        pc = self.track_col[o.track]
+        if (pc < 0).any():
+            raise ValueError("observations of tracks outside the problem")
+        free = fc >= 0
+        cols, rows = [], []
+        for axis in range(2):
+            r = 2 * np.arange(M) + axis
+            for k in range(3):
+                rows.append(r[free]); cols.append(3 * fc[free] + k)
+            if self.n_trans:
+                for k in range(3):
+                    rows.append(r[free]); cols.append(self.off_t + 3 * fc[free] + k)
+            for k in range(3):
+                rows.append(r); cols.append(self.off_X + 3 * pc + k)
+            if self.refine_focal:
+                rows.append(r); cols.append(np.full(M, self.off_f))
+            if self.refine_k1:
+                rows.append(r); cols.append(np.full(M, self.off_k))
+        rows = np.concatenate(rows)
+        cols = np.concatenate(cols)
+        nnz = rows.size
+        pattern = coo_matrix((np.arange(1, nnz + 1, dtype=np.float64), (rows, cols)),
+                             shape=(2 * M, self.n_params)).tocsr()
+        self._perm = pattern.data.astype(np.int64) - 1
+        self._indices = pattern.indices.copy()
+        self._indptr = pattern.indptr.copy()
+        self._free = free
+
+    # --- model ------------------------------------------------------------------------
+    def _camera_points(self, x: np.ndarray, t0: np.ndarray):
+        R, t, X, fx, k1 = self.unpack(x, t0)
+        o = self.obs
+        RX = np.einsum("mij,mj->mi", R[o.frame], X[self.track_col[o.track]])
+        xc = RX + t[o.frame]
+        return R, t, X, fx, k1, RX, xc
+
+    def residuals(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
+        """[2M] weighted pixel residuals, (u, v) interleaved per observation."""
+        _, _, _, fx, k1, _, xc = self._camera_points(x, t0)
+        cam = self.camera
+        z = xc[:, 2]
+        mx, my = xc[:, 0] / z, xc[:, 1] / z
+        d = 1.0 + k1 * (mx * mx + my * my)
+        u = fx * d * mx + cam.cx
+        v = fx * self.aspect * d * my + cam.cy
+        r = np.stack([u - self.obs.xy[:, 0], v - self.obs.xy[:, 1]], axis=1)
+        return (r * self.sqrt_w[:, None]).ravel()
+
+    def jacobian(self, x: np.ndarray, t0: np.ndarray) -> csr_matrix:
+        """[2M, n_params] analytic Jacobian of `residuals` as a CSR matrix."""
+        R, _, _, fx, k1, RX, xc = self._camera_points(x, t0)
+        o = self.obs
+        M = len(o)
+        fy = fx * self.aspect
+        z = xc[:, 2]
+        iz = 1.0 / z
+        mx, my = xc[:, 0] * iz, xc[:, 1] * iz
+        r2 = mx * mx + my * my
+        d = 1.0 + k1 * r2
+        # D_pi: d(u, v) / d(mx, my)
+        Dpi = np.empty((M, 2, 2))
+        Dpi[:, 0, 0] = fx * (d + 2 * k1 * mx * mx)
+        Dpi[:, 0, 1] = fx * 2 * k1 * mx * my
+        Dpi[:, 1, 0] = fy * 2 * k1 * mx * my
+        Dpi[:, 1, 1] = fy * (d + 2 * k1 * my * my)
+        Dm = np.zeros((M, 2, 3))
+        Dm[:, 0, 0] = iz
+        Dm[:, 0, 2] = -mx * iz
+        Dm[:, 1, 1] = iz
+        Dm[:, 1, 2] = -my * iz
+        J_xc = (Dpi @ Dm) * self.sqrt_w[:, None, None]  # [M, 2, 3]
+        J_X = J_xc @ R[o.frame]
+        free = self._free
+        fc = self.frame_col[o.frame[free]]
+        d_rot = x[:self.n_rot].reshape(-1, 3)
+        Jl = so3_left_jacobian(d_rot)[fc]  # [Mf, 3, 3]
+        J_d = -(J_xc[free] @ skew(RX[free])) @ Jl
+        J_t = J_xc[free]
+        per_axis = []
+        for axis in range(2):
+            parts = [J_d[:, axis, k] for k in range(3)]
+            if self.n_trans:
+                parts += [J_t[:, axis, k] for k in range(3)]
+            parts += [J_X[:, axis, k] for k in range(3)]
+            if self.refine_focal:
+                parts.append((d * (mx if axis == 0 else self.aspect * my)) * self.sqrt_w)
+            if self.refine_k1:
+                parts.append(((fx if axis == 0 else fy) * r2 * (mx if axis == 0 else my))
+                             * self.sqrt_w)
+            per_axis += parts
+        data = np.concatenate(per_axis)
+        return csr_matrix((data[self._perm], self._indices, self._indptr),
+                          shape=(2 * M, self.n_params))
+
+
+def bundle_adjust(
+    R: np.ndarray,
+    t: np.ndarray,
+    points: np.ndarray,
+    camera: Camera,
+    obs: Observations,
+    root: int,
+    options: BundleAdjustmentOptions | None = None,
+    callback: Callable[[], None] | None = None,
+) -> BundleAdjustmentResult:
+    """Refine poses, points and the camera by robust least squares; drop outliers; repeat.
+
+    Args:
+        R: [T, 3, 3], t: [T, 3] cam_from_world (frames with NaN are left out).
+        points: [N, 3] initial points (tracks with NaN are left out).
+        camera: initial camera (principal point fixed).
+        obs: M observations with weights (zero-weight observations are left out).
+        root: frame whose pose is held fixed.
+        options: loss, tolerances, rounds.
+        callback: called at every residual evaluation (may raise to stop).
+    Returns:
+        A BundleAdjustmentResult.
+    """
+    opts = options or BundleAdjustmentOptions()
+    if opts.loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {opts.loss!r}")
+    if opts.tr_solver not in ("lsmr", "exact"):
+        raise ValueError(f"tr_solver must be 'lsmr' or 'exact', got {opts.tr_solver!r}")
+    R = R.copy()
+    t = t.copy()
+    X = points.copy()
+    cam = camera
+    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    if not posed[root]:
+        raise ValueError(f"root frame {root} has no pose")
+    active = posed[obs.frame] & np.isfinite(X[obs.track]).all(axis=1) & (obs.weight > 0)
+    n_eval = 0
+    solve_time = 0.0
+    initial_cost = final_cost = float("nan")
+    status = ""
+    for rnd in range(max(opts.num_rounds, 1)):
+        counts = np.bincount(obs.track[active], minlength=X.shape[0])
+        active &= counts[obs.track] >= opts.min_track_length
+        sub = obs.subset(active)
+        if len(sub) == 0:
+            break
+        frames = np.unique(np.r_[sub.frame, root])
+        tracks = np.unique(sub.track)
+        prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
+                         opts.fix_translations)
+        x0 = prob.pack(t, X, cam)
+
+        def fun(x, prob=prob):
+            if callback is not None:
+                callback()
+            return prob.residuals(x, t)
+
+        def jac(x, prob=prob):
+            return prob.jacobian(x, t)
+
+        tr_options = {}
+        if opts.lsmr_max_iterations is not None and opts.tr_solver == "lsmr":
+            tr_options["maxiter"] = opts.lsmr_max_iterations
+        t0 = time.perf_counter()
+        res = least_squares(fun, x0, jac=jac, method="trf", loss=opts.loss,
+                            f_scale=opts.loss_scale_px, x_scale="jac", tr_solver=opts.tr_solver,
+                            tr_options=tr_options, max_nfev=opts.max_iterations,
+                            ftol=opts.function_tolerance, xtol=opts.parameter_tolerance,
+                            gtol=opts.gradient_tolerance, verbose=opts.verbose)
+        solve_time += time.perf_counter() - t0
+        n_eval += int(res.nfev)
+        status = res.message
+        Rn, tn, Xp, fx, k1 = prob.unpack(res.x, t)
+        initial_cost = robust_cost(fun(x0).reshape(-1, 2), opts.loss, opts.loss_scale_px)
+        final_cost = float(res.cost)
+        R, t = Rn, tn
+        X[tracks] = Xp
+        cam = Camera(cam.width, cam.height, fx, fx * prob.aspect, cam.cx, cam.cy, k1)
+        logger.debug("BA round %d: %d obs, %d points, cost %.4g -> %.4g, %d evals, %.2fs, f=%.2f",
+                     rnd, len(sub), tracks.size, initial_cost, final_cost, res.nfev,
+                     time.perf_counter() - t0, fx)
+        if rnd == opts.num_rounds - 1:
+            break
+        err = np.full(len(obs), np.inf)
+        err[active] = np.linalg.norm(prob.residuals(res.x, t).reshape(-1, 2)
+                                     / np.maximum(prob.sqrt_w[:, None], 1e-300), axis=1)
+        new = active & (err <= opts.max_reproj_error_px)
+        if np.array_equal(new, active):
+            break
+        active = new
+    return BundleAdjustmentResult(R=R, t=t, points=X, camera=cam, obs_inlier=active,
+                                  initial_cost=initial_cost, final_cost=final_cost,
+                                  num_evaluations=n_eval, solve_time_s=solve_time, status=status)

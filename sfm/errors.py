@@ -1,0 +1,17 @@
+"""Exceptions of the SfM pipeline: one line each, printed as-is by the CLI."""
+
+from __future__ import annotations
+
+__all__ = ["SfmError", "SfmInputError", "SfmCancelled"]
+
+
+class SfmError(Exception):
+    """The reconstruction cannot go on; the message is one line for people."""
+
+
+class SfmInputError(SfmError, ValueError):
+    """The input tracks, sizes or intrinsics are unusable (shape, NaN, too few, ...)."""
+
+
+class SfmCancelled(SfmError):
+    """The progress callback asked the run to stop."""

@@ -1,0 +1,205 @@
+"""Global positioning: camera translations and points jointly, from known rotations.
+
+With rotations R_i (cam_from_world) known, every observation m = (m_x, m_y) (normalised
+coordinates) of point X_j in frame i gives two equations linear in X_j and t_i:
+
+    (R_i X_j + t_i)_x - m_x (R_i X_j + t_i)_z = 0
+    (R_i X_j + t_i)_y - m_y (R_i X_j + t_i)_z = 0
+
+Dividing by the depth z turns them into the reprojection error (x/z - m_x, y/z - m_y).
+We solve the homogeneous system in the least-squares sense with the gauge fixed by
+t_root = 0 and a mean depth of one (sum_o z_o = M), by iteratively reweighted least
+squares: weights 1 / z^2 from the previous iterate (reprojection error) times Cauchy
+weights on the pixel error (robust to outlier tracks). Unlike translation averaging from
+pairwise directions, this sees the spacing of cameras moving along a straight line,
+which video often does (GLOMAP's argument for joint positioning).
+
+Each iterate is exact: the points are eliminated by a Schur complement and the dense
+3F x 3F camera system is solved by Cholesky.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from sfm.geometry import pixels_to_normalized
+from sfm.scene import Observations
+
+__all__ = ["GlobalPositioningOptions", "PositioningResult", "global_positioning"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class GlobalPositioningOptions:
+    """Linear known-rotation positioning with IRLS."""
+
+    num_iterations: int = 10
+    #: Cauchy scales in pixels for the successive iterations (the last one repeats)
+    robust_scales_px: tuple[float, ...] = (64.0, 32.0, 16.0, 8.0, 4.0, 2.0)
+    #: frames with fewer observations are left unregistered
+    min_observations_per_frame: int = 8
+    #: tracks processed per block when forming the Schur complement (memory bound)
+    block_tracks: int = 1000
+
+
+@dataclass
+class PositioningResult:
+    """Result of `global_positioning`.
+
+    - t: [T, 3] cam_from_world translations (NaN for frames not positioned).
+    - points: [N, 3] world points (NaN for tracks without observations).
+    - error_px: [M] reprojection error of each observation (inf behind the camera).
+    - weight: [M] final robust weight of each observation, in [0, 1].
+    """
+
+    t: np.ndarray
+    points: np.ndarray
+    error_px: np.ndarray
+    weight: np.ndarray
+
+
+def _segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of values [M, ...] by index [M] into [n, ...]."""
+    out = np.zeros((n,) + values.shape[1:])
+    flat = values.reshape(len(values), -1)
+    acc = out.reshape(n, -1)
+    for k in range(flat.shape[1]):
+        acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
+    return out
+
+
+def global_positioning(
+    R: np.ndarray,
+    K: np.ndarray,
+    obs: Observations,
+    num_tracks: int,
+    root: int,
+    options: GlobalPositioningOptions | None = None,
+) -> PositioningResult:
+    """Camera translations and world points from rotations and track observations.
+
+    Args:
+        R: [T, 3, 3] cam_from_world rotations (NaN rows: frame not registered).
+        K: [3, 3] intrinsics.
+        obs: M observations (track, frame, xy pixels, weight); observations of frames
+            with NaN rotations are ignored.
+        num_tracks: N.
+        root: frame whose camera centre is the origin (t_root = 0); needs a rotation.
+        options: iteration count and robust schedule.
+    Returns:
+        A PositioningResult. Scale: the mean depth of the observations is one.
+    Raises:
+        ValueError: root without a rotation or inconsistent shapes.
+    """
+    opts = options or GlobalPositioningOptions()
+    T = R.shape[0]
+    if R.shape != (T, 3, 3):
+        raise ValueError(f"R: expected [T, 3, 3], got {list(R.shape)}")
+    if not np.isfinite(R[root]).all():
+        raise ValueError(f"root frame {root} has no rotation")
+    known = np.isfinite(R).all(axis=(1, 2))
+    use = known[obs.frame] & (obs.weight > 0)
+    counts = np.bincount(obs.frame[use], minlength=T)
+    known &= counts >= opts.min_observations_per_frame
+    known[root] = True
+    use = known[obs.frame] & (obs.weight > 0)
+    per_track = np.bincount(obs.track[use], minlength=num_tracks)
+    use &= per_track[obs.track] >= 2
+
+    M_all = len(obs)
+    fr, tr = obs.frame[use], obs.track[use]
+    tracks_used, jj = np.unique(tr, return_inverse=True)
+    n_pts = tracks_used.size
+    f_px = 0.5 * (K[0, 0] + K[1, 1])
+    m = pixels_to_normalized(obs.xy[use], K)
+    Ro = R[fr]
+    a = np.stack([Ro[:, 0] - m[:, :1] * Ro[:, 2], Ro[:, 1] - m[:, 1:] * Ro[:, 2]], axis=1)  # [M,2,3]
+    M = len(fr)
+    c = np.zeros((M, 2, 3))
+    c[:, 0, 0] = 1.0
+    c[:, 1, 1] = 1.0
+    c[:, 0, 2] = -m[:, 0]
+    c[:, 1, 2] = -m[:, 1]
+
+    frames_free = np.flatnonzero(known & (np.arange(T) != root))
+    col = np.full(T, -1, np.int64)
+    col[frames_free] = np.arange(frames_free.size)
+    F = frames_free.size
+    oc = col[fr]  # camera column per observation (-1 for the root)
+    free = oc >= 0
+
+    s = obs.weight[use].astype(np.float64).copy()  # residual weights
+    t = np.zeros((T, 3))
+    X = np.zeros((n_pts, 3))
+    err = np.zeros(M)
+    robust = np.ones(M)
+    for it in range(opts.num_iterations):
+        V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
+        tr_V = np.trace(V, axis1=1, axis2=2)
+        V += (1e-8 * np.maximum(tr_V, 1e-300))[:, None, None] * np.eye(3)
+        W = s[:, None, None] * np.einsum("mki,mkj->mij", c, a)  # [M, 3(t), 3(X)]
+        U = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", c, c), fr, T)
+
+        L = np.linalg.cholesky(V)  # V = L L^T
+        Linv = np.linalg.inv(L)
+        Vinv = np.swapaxes(Linv, 1, 2) @ Linv
+        S = np.zeros((3 * F, 3 * F))
+        for k, fk in enumerate(frames_free):
+            S[3 * k:3 * k + 3, 3 * k:3 * k + 3] = U[fk]
+        B = W @ np.swapaxes(Linv[jj], 1, 2)  # W_o L_j^-T, [M, 3, 3]
+        order = np.argsort(jj, kind="stable")
+        starts = np.searchsorted(jj[order], np.arange(0, n_pts, opts.block_tracks))
+        bounds = list(starts) + [M]
+        for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True):
+            sel = order[b0:b1]
+            sel = sel[free[sel]]
+            if sel.size == 0:
+                continue
+            j0 = jj[order[b0]]
+            width = int(jj[sel].max() - j0 + 1)
+            Bd = np.zeros((3 * F, 3 * width))
+            rows = (3 * oc[sel])[:, None, None] + np.arange(3)[None, :, None]
+            cols = (3 * (jj[sel] - j0))[:, None, None] + np.arange(3)[None, None, :]
+            Bd[rows, cols] = B[sel]
+            S -= Bd @ Bd.T
+        S = 0.5 * (S + S.T)
+        if F == 0:
+            break
+        # min t^T S t subject to sum |c_i - c_root|^2 = sum |t_i|^2 = 1: smallest eigenvector
+        evals, evecs = np.linalg.eigh(S)
+        t = np.zeros((T, 3))
+        t[frames_free] = evecs[:, 0].reshape(F, 3)
+        WtT = _segment_sum(np.einsum("mij,mi->mj", W[free], t[fr[free]]), jj[free], n_pts)
+        X = -np.einsum("nij,nj->ni", Vinv, WtT)
+        z = np.einsum("mi,mi->m", Ro[:, 2], X[jj]) + t[fr, 2]
+        if np.sum(np.sign(z)) < 0:  # the eigenvector's sign: points in front of the cameras
+            t, X, z = -t, -X, -z
+        # report in a scale with mean absolute depth one
+        scale = np.mean(np.abs(z))
+        t, X, z = t / scale, X / scale, z / scale
+        x_cam = np.einsum("mij,mj->mi", Ro, X[jj]) + t[fr]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)
+        err = np.where(z > 0, err, np.inf)
+        sigma = opts.robust_scales_px[min(it, len(opts.robust_scales_px) - 1)]
+        robust = np.where(z > 0, 1.0 / (1.0 + (err / sigma) ** 2), 0.0)
+        z_floor = 1e-3 * np.median(z[z > 0]) if (z > 0).any() else 1.0
+        zpos = np.maximum(np.where(z > 0, z, 1.0), z_floor)
+        s = obs.weight[use] * robust / zpos**2
+        logger.debug("positioning iter %d: median error %.3f px, %.1f%% inliers (sigma %.1f px)",
+                     it, float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any()
+                     else np.inf, 100 * np.mean(robust > 0.5), sigma)
+
+    t_out = np.full((T, 3), np.nan)
+    t_out[known] = t[known]
+    pts = np.full((num_tracks, 3), np.nan)
+    pts[tracks_used] = X
+    err_all = np.full(M_all, np.inf)
+    err_all[use] = err
+    w_all = np.zeros(M_all)
+    w_all[use] = robust
+    return PositioningResult(t=t_out, points=pts, error_px=err_all, weight=w_all)
