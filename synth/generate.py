@@ -23,7 +23,7 @@ from .render import (
     track_ground_truth,
 )
 from .scene import Chain, Part, RigidMotion, Scene, SceneObject, pose_matrix
-from .textures import make_texture, photo_paths
+from .textures import Texture, make_texture, photo_paths
 from .trajectories import TRAJECTORY_KINDS, sample_camera_path
 
 __all__ = ["DIFFICULTIES", "EVAL_SEED_BASE", "IMAGE_SIZES", "ClipOptions", "eval_seeds",
@@ -175,8 +175,15 @@ def sample_scene(seed: int, options: ClipOptions | None = None) -> Scene:
     weak = bool(rng.random() < 0.2)
     contrast_bg = rng.uniform(0.05, 0.2) if weak else 1.0
 
-    def texture(contrast: float = 1.0):
-        return make_texture(rng, photos, contrast=contrast)
+    # Textures draw from their own stream, so skipping them (render=False) leaves the
+    # geometry, camera and tracks exactly as in the rendered clip.
+    texture_rng = np.random.default_rng([seed, 3])
+    blank = Texture([np.full((1, 1, 3), 0.5, np.float32)])
+
+    def texture(contrast: float = 1.0) -> Texture:
+        if not options.render:
+            return blank
+        return make_texture(texture_rng, photos, contrast=contrast)
 
     room_depth = rng.uniform(6.0, 16.0)
     path = sample_camera_path(rng, trajectory, num_frames, scene_depth_m=0.6 * room_depth)

@@ -82,9 +82,12 @@ def test_depth_maps_agree_across_views(small_clip):
     u, v = proj[0] / proj[2], proj[1] / proj[2]
     inside = (cam1[2] > 0.1) & (u > 0) & (u < w - 1) & (v > 0) & (v < h - 1)
     du, dv = np.round(u[inside]).astype(int), np.round(v[inside]).astype(int)
-    rel = np.abs(clip.depth[-1, dv, du] - cam1[2, inside]) / cam1[2, inside]
+    static_there = ~clip.masks[-1, dv, du]
+    ratio = (clip.depth[-1, dv, du] / cam1[2, inside])[static_there]
     assert inside.mean() > 0.5
-    assert (rel < 0.02).mean() > 0.8
+    assert (np.abs(ratio - 1) < 0.02).mean() > 0.85  # the rest is hidden in the last view
+    # Seeing past a static surface point would mean a wrong depth map or pose.
+    assert (ratio > 1.02).mean() < 0.02
 
 
 def test_masks_agree_with_dynamic_labels(small_clip):
