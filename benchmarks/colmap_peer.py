@@ -44,12 +44,18 @@ from benchmarks.common import (  # noqa: E402
     run_info,
     write_json,
 )
-from metrics.pose import MIN_REGISTERED_FRACTION, PoseMetrics, pose_metrics  # noqa: E402
+from metrics.pose import (  # noqa: E402
+    MIN_REGISTERED_FRACTION,
+    PoseMetrics,
+    pose_metrics,
+    trajectory_extent,
+)
 from sfm.tum import read_tum, write_tum  # noqa: E402
 
 __all__ = [
     "MAPPERS",
     "MATCHERS",
+    "TABLE_COLUMNS",
     "ColmapOptions",
     "ColmapResult",
     "FeatureStage",
@@ -59,6 +65,7 @@ __all__ = [
     "registered_poses",
     "run_clip",
     "run_colmap",
+    "table_row",
 ]
 
 logger = logging.getLogger(__name__)
@@ -76,11 +83,13 @@ class ColmapOptions:
     sequential_overlap: int = 10  # neighbours matched per frame (COLMAP default)
     camera_model: str = "SIMPLE_RADIAL"  # one camera for all frames
     max_num_features: int = 8192  # SIFT features per image
-    # incremental initial pair (COLMAP defaults); forward motion (KITTI) fails at 16 degrees
+    # incremental mapper's initial pair (COLMAP defaults); KITTI's forward motion registers
+    # nothing with them, it needs init_max_forward_motion=1.0 (see docs/benchmarks.md)
     init_min_tri_angle_deg: float = 16.0
     init_max_forward_motion: float = 0.95
-    num_threads: int = 2  # the benchmark machines are small and shared
-    random_seed: int = 0  # fixed, so runs repeat
+    num_threads: int = 2  # extraction and matching; the benchmark machines are small
+    mapper_num_threads: int = 1  # multi-threaded global mapping does not repeat run to run
+    random_seed: int = 0  # RANSAC in matching, and the mappers
 
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
@@ -108,6 +117,7 @@ class ColmapResult:
     num_models: int  # reconstructions COLMAP returned
     num_points3d: int  # in the largest reconstruction
     metrics: PoseMetrics | None  # None without ground truth
+    gt_extent: float | None  # largest distance between GT camera centres, GT units
     extract_s: float
     match_s: float
     mapping_s: float
@@ -129,7 +139,7 @@ class ColmapResult:
 
     @property
     def failed(self) -> bool:
-        """An error, or the project's rule (registered fraction < 0.8, or no metrics)."""
+        """An error, else `metrics.failed`, else the project's rule (registered fraction < 0.8)."""
         if self.error is not None:
             return True
         if self.metrics is not None:
@@ -213,16 +223,18 @@ def extract_and_match(
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = options.random_seed  # default -1: a new seed every run
+    common = dict(verification_options=verification, device=pycolmap.Device.cpu)
+    pycolmap.set_random_seed(options.random_seed)
     start = time.perf_counter()
     if options.matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = options.sequential_overlap
         pairing.num_threads = options.num_threads
-        pycolmap.match_sequential(
-            database_path, matching, pairing_options=pairing, device=pycolmap.Device.cpu
-        )
+        pycolmap.match_sequential(database_path, matching, pairing_options=pairing, **common)
     else:
-        pycolmap.match_exhaustive(database_path, matching, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(database_path, matching, **common)
     match_s = time.perf_counter() - start
     return FeatureStage(database_path, image_names, extract_s, match_s)
 
@@ -230,16 +242,21 @@ def extract_and_match(
 def _mapper_options(mapper: str, options: ColmapOptions) -> Any:
     if mapper == "incremental":
         pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.num_threads = options.num_threads
+        pipeline.num_threads = options.mapper_num_threads
         pipeline.random_seed = options.random_seed
         pipeline.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
         pipeline.mapper.init_max_forward_motion = options.init_max_forward_motion
+        pipeline.mapper.random_seed = options.random_seed
+        pipeline.triangulation.random_seed = options.random_seed
         return pipeline
     pipeline = pycolmap.GlobalPipelineOptions()
-    pipeline.num_threads = options.num_threads
+    pipeline.num_threads = options.mapper_num_threads
     pipeline.random_seed = options.random_seed
-    pipeline.mapper.num_threads = options.num_threads
+    pipeline.mapper.num_threads = options.mapper_num_threads
     pipeline.mapper.random_seed = options.random_seed
+    pipeline.mapper.rotation_averaging.random_seed = options.random_seed
+    pipeline.mapper.global_positioning.random_seed = options.random_seed
+    pipeline.mapper.retriangulation.random_seed = options.random_seed
     pipeline.mapper.global_positioning.use_gpu = False
     pipeline.mapper.bundle_adjustment.ceres.use_gpu = False
     return pipeline
@@ -262,6 +279,7 @@ def map_frames(
     database_path = output_dir / "database.db"  # mappers may write to it: keep the shared one
     shutil.copyfile(features.database_path, database_path)
     run = pycolmap.incremental_mapping if mapper == "incremental" else pycolmap.global_mapping
+    pycolmap.set_random_seed(options.random_seed)
     start = time.perf_counter()
     models = run(database_path, Path(frames_dir), output_dir, _mapper_options(mapper, options))
     seconds = time.perf_counter() - start
@@ -286,15 +304,17 @@ def _score(
     else:
         indices, poses, num_points3d = np.zeros(0, dtype=int), np.zeros((0, 4, 4)), 0
     write_tum(est_tum_path, indices / fps, poses)
-    scores = None
+    scores, extent = None, None
     if gt_tum is not None:
         gt_t, gt_poses = read_tum(gt_tum)
         scores = pose_metrics(gt_t, gt_poses, indices / fps, poses)
+        extent = trajectory_extent(gt_poses)
     return ColmapResult(
         **result_base,
         num_registered=len(indices),
         num_points3d=num_points3d,
         metrics=scores,
+        gt_extent=extent,
         est_tum_path=str(est_tum_path),
         error=error,
     )
@@ -389,6 +409,7 @@ TABLE_COLUMNS: tuple[Column, ...] = (
     ("mapper", "mapper", ""),
     ("registered", "registered", ""),
     ("ate", "ATE", ".4f"),
+    ("ate_rel_pct", "ATE / extent (%)", ".2f"),
     ("rpe_trans", "RPE trans", ".4f"),
     ("rpe_rot_deg", "RPE rot (deg)", ".3f"),
     ("failed", "failed", ""),
@@ -404,6 +425,8 @@ def table_row(result: ColmapResult) -> dict[str, Any]:
     frames = result.metrics.num_frames if result.metrics is not None else result.num_frames
     row["registered"] = f"{result.num_registered}/{frames}"
     row["features_s"] = result.extract_s + result.match_s
+    if result.metrics is not None and result.gt_extent:
+        row["ate_rel_pct"] = 100.0 * result.metrics.ate / result.gt_extent
     return row
 
 
@@ -426,7 +449,18 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--fps", type=float, help="frame rate where a clip has no intrinsics.json fps (KITTI: 10)"
     )
-    parser.add_argument("--threads", type=int, default=ColmapOptions.num_threads)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=ColmapOptions.num_threads,
+        help="feature extraction and matching threads (default %(default)s)",
+    )
+    parser.add_argument(
+        "--mapper-threads",
+        type=int,
+        default=ColmapOptions.mapper_num_threads,
+        help="mapping threads (default %(default)s: more make global mapping non-repeatable)",
+    )
     parser.add_argument("--seed", type=int, default=ColmapOptions.random_seed)
     parser.add_argument(
         "--init-min-tri-angle-deg",
@@ -460,6 +494,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         matcher=args.matcher,
         sequential_overlap=args.overlap,
         num_threads=args.threads,
+        mapper_num_threads=args.mapper_threads,
         random_seed=args.seed,
         init_min_tri_angle_deg=args.init_min_tri_angle_deg,
         init_max_forward_motion=args.init_max_forward_motion,

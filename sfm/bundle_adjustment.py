@@ -5,13 +5,21 @@ cam_from_world translation t_i; per point its world position X_j; optionally the
 focal length f (fx = f, fy = f * fy0 / fx0) and the SIMPLE_RADIAL coefficient k1. The
 reference frame's pose is held fixed (the scale gauge stays free: the trust region copes).
 
-Residuals, per observation o of point j in frame i, are sqrt(w_o) * (pi(R_i X_j + t_i) - x_o)
-in pixels with
+Per observation o of point j in frame i the reprojection error, in pixels, is
+e_o = sqrt(w_o) * (pi(R_i X_j + t_i) - x_o) with
 
-    m = (x/z, y/z), d = 1 + k1 |m|^2, pi = (fx d m_x + cx, fy d m_y + cy)
+    m = (x/z, y/z), d = 1 + k1 |m|^2, pi = (fx d m_x + cx, fy d m_y + cy).
 
-and a robust loss rho (scipy's `loss` with `f_scale` in pixels), so the cost is
-0.5 * sum_o f_scale^2 rho(|r_o|^2 / f_scale^2) -- the same as Ceres' 0.5 sum rho(s).
+Robust loss per observation, as Ceres and COLMAP apply it (to the squared norm of the
+2-vector, not to x and y apart as scipy's built-in `loss` would): the cost is
+0.5 * sum_o c^2 rho(|e_o|^2 / c^2) with c = `loss_scale_px`. We hand least_squares the
+residuals r_o = phi(s_o) e_o, phi = sqrt(rho(s) / s), s = |e|^2 / c^2, whose squares sum
+to exactly that cost, with loss='linear'; their Jacobian is (phi I + q'(s) / (phi c^2)
+e e^T) de/dx with q = rho(s) / s. So `result.cost` is Ceres' cost of the same problem.
+
+Conditioning: least_squares runs in variables y with x = x_ref + P y, P block diagonal
+with (J_b^T J_b)^(-1/2) per camera (6x6) and per point (3x3) at x_ref (block-Jacobi
+preconditioning of LSMR by a constant change of variables), plus x_scale='jac'.
 After each solve, observations above `max_reproj_error_px` are dropped and it solves again.
 
 Jacobian blocks (x_c = R X + t camera point):
@@ -35,11 +43,11 @@ from sfm.geometry import skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
 
 __all__ = ["LOSSES", "BundleAdjustmentOptions", "BundleAdjustmentResult", "BAProblem",
-           "bundle_adjust", "robust_cost"]
+           "bundle_adjust", "robust_cost", "loss_ratio", "block_jacobi"]
 
 logger = logging.getLogger(__name__)
 
-LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 
 
 @dataclass
@@ -52,14 +60,16 @@ class BundleAdjustmentOptions:
     refine_k1: bool = False
     #: hold every translation fixed (pure rotation: points act as directions)
     fix_translations: bool = False
-    max_iterations: int = 100
+    #: residual evaluations per round (least_squares max_nfev)
+    max_iterations: int = 50
     function_tolerance: float = 1e-8
     parameter_tolerance: float = 1e-8
     gradient_tolerance: float = 1e-8
     #: 'lsmr' (iterative, sparse) is the only trust-region solver scipy offers for sparse J
     tr_solver: str = "lsmr"
-    #: LSMR iterations per trust-region step (None: scipy's default)
-    lsmr_max_iterations: int | None = None
+    #: LSMR iterations per trust-region step, and its atol = btol
+    lsmr_max_iterations: int = 100
+    lsmr_tolerance: float = 1e-10
     #: drop observations above this reprojection error between solves
     max_reproj_error_px: float = 4.0
     #: solve-then-drop rounds (1 = a single solve, no dropping)
@@ -112,11 +122,38 @@ def robust_cost(residuals: np.ndarray, loss: str, scale: float) -> float:
         rho = np.where(s <= 1.0, s, 2.0 * np.sqrt(s) - 1.0)
     elif loss == "soft_l1":
         rho = 2.0 * (np.sqrt(1.0 + s) - 1.0)
-    elif loss == "cauchy":
-        rho = np.log1p(s)
     else:
-        rho = np.arctan(s)
+        rho = np.log1p(s)
     return float(0.5 * scale**2 * rho.sum())
+
+
+def loss_ratio(s: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
+    """q(s) = rho(s) / s and its derivative q'(s), for s = |e|^2 / c^2 >= 0.
+
+    Args:
+        s: [M] scaled squared residual norms. loss: one of LOSSES.
+    Returns:
+        q [M] in (0, 1] and dq [M] (<= 0).
+    """
+    s = np.asarray(s, dtype=np.float64)
+    if loss == "linear":
+        return np.ones_like(s), np.zeros_like(s)
+    if loss == "huber":
+        big = s > 1.0
+        sb = np.where(big, s, 1.0)
+        q = np.where(big, 2.0 / np.sqrt(sb) - 1.0 / sb, 1.0)
+        dq = np.where(big, -sb**-1.5 + sb**-2.0, 0.0)
+        return q, dq
+    if loss == "soft_l1":
+        r = np.sqrt(1.0 + s)
+        return 2.0 / (r + 1.0), -1.0 / ((r + 1.0) ** 2 * r)
+    if loss == "cauchy":
+        small = s < 1e-4
+        ss = np.where(small, 1.0, s)
+        q = np.where(small, 1.0 - s / 2.0 + s * s / 3.0, np.log1p(ss) / ss)
+        dq = np.where(small, -0.5 + 2.0 * s / 3.0, (ss / (1.0 + ss) - np.log1p(ss)) / ss**2)
+        return q, dq
+    raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
 
 
 class BAProblem:
@@ -128,12 +165,18 @@ class BAProblem:
         frames: [F] frames in the problem; root: a frame in it whose pose is fixed.
         tracks: [P] point indices in the problem.
         camera: initial camera; refine_focal / refine_k1 / fix_translations as in the options.
+        loss, loss_scale_px: per-observation robust loss (see the module docstring).
     The parameter vector is [d (3F'), t (3F'), X (3P), f?, k1?] with F' = free frames.
     """
 
     def __init__(self, R0: np.ndarray, obs: Observations, frames: np.ndarray, root: int,
                  tracks: np.ndarray, camera: Camera, refine_focal: bool, refine_k1: bool,
-                 fix_translations: bool = False):
+                 fix_translations: bool = False, loss: str = "linear",
+                 loss_scale_px: float = 1.0):
+        if loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+        self.loss = loss
+        self.loss_scale_px = float(loss_scale_px)
         self.R0 = R0
         self.obs = obs
         self.camera = camera
@@ -200,16 +243,21 @@ class BAProblem:
         for axis in range(2):
             r = 2 * np.arange(M) + axis
             for k in range(3):
-                rows.append(r[free]); cols.append(3 * fc[free] + k)
+                rows.append(r[free])
+                cols.append(3 * fc[free] + k)
             if self.n_trans:
                 for k in range(3):
-                    rows.append(r[free]); cols.append(self.off_t + 3 * fc[free] + k)
+                    rows.append(r[free])
+                    cols.append(self.off_t + 3 * fc[free] + k)
             for k in range(3):
-                rows.append(r); cols.append(self.off_X + 3 * pc + k)
+                rows.append(r)
+                cols.append(self.off_X + 3 * pc + k)
             if self.refine_focal:
-                rows.append(r); cols.append(np.full(M, self.off_f))
+                rows.append(r)
+                cols.append(np.full(M, self.off_f))
             if self.refine_k1:
-                rows.append(r); cols.append(np.full(M, self.off_k))
+                rows.append(r)
+                cols.append(np.full(M, self.off_k))
         rows = np.concatenate(rows)
         cols = np.concatenate(cols)
         nnz = rows.size
@@ -228,8 +276,8 @@ class BAProblem:
         xc = RX + t[o.frame]
         return R, t, X, fx, k1, RX, xc
 
-    def residuals(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
-        """[2M] weighted pixel residuals, (u, v) interleaved per observation."""
+    def errors(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
+        """[M, 2] weighted reprojection errors e_o in pixels (before the robust loss)."""
         _, _, _, fx, k1, _, xc = self._camera_points(x, t0)
         cam = self.camera
         z = xc[:, 2]
@@ -238,7 +286,20 @@ class BAProblem:
         u = fx * d * mx + cam.cx
         v = fx * self.aspect * d * my + cam.cy
         r = np.stack([u - self.obs.xy[:, 0], v - self.obs.xy[:, 1]], axis=1)
-        return (r * self.sqrt_w[:, None]).ravel()
+        return r * self.sqrt_w[:, None]
+
+    def _robust(self, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c2 = self.loss_scale_px**2
+        q, dq = loss_ratio(np.sum(e * e, axis=1) / c2, self.loss)
+        phi = np.sqrt(q)
+        return phi, dq / (phi * c2), q
+
+    def residuals(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
+        """[2M] robustified residuals phi(s_o) e_o, (u, v) interleaved per observation;
+        0.5 * |r|^2 is the robust cost."""
+        e = self.errors(x, t0)
+        phi, _, _ = self._robust(e)
+        return (phi[:, None] * e).ravel()
 
     def jacobian(self, x: np.ndarray, t0: np.ndarray) -> csr_matrix:
         """[2M, n_params] analytic Jacobian of `residuals` as a CSR matrix."""
@@ -262,7 +323,16 @@ class BAProblem:
         Dm[:, 0, 2] = -mx * iz
         Dm[:, 1, 1] = iz
         Dm[:, 1, 2] = -my * iz
-        J_xc = (Dpi @ Dm) * self.sqrt_w[:, None, None]  # [M, 2, 3]
+        # robust loss: G = phi I + kappa e e^T applied to every 2-row block
+        xy_err = np.stack([fx * d * mx + self.camera.cx - o.xy[:, 0],
+                           fy * d * my + self.camera.cy - o.xy[:, 1]], axis=1)
+        e = xy_err * self.sqrt_w[:, None]
+        phi, kappa, _ = self._robust(e)
+        G = kappa[:, None, None] * (e[:, :, None] * e[:, None, :])
+        G[:, 0, 0] += phi
+        G[:, 1, 1] += phi
+        Gw = G * self.sqrt_w[:, None, None]  # [M, 2, 2], includes the observation weight
+        J_xc = Gw @ (Dpi @ Dm)  # [M, 2, 3]
         J_X = J_xc @ R[o.frame]
         free = self._free
         fc = self.frame_col[o.frame[free]]
@@ -277,14 +347,60 @@ class BAProblem:
                 parts += [J_t[:, axis, k] for k in range(3)]
             parts += [J_X[:, axis, k] for k in range(3)]
             if self.refine_focal:
-                parts.append((d * (mx if axis == 0 else self.aspect * my)) * self.sqrt_w)
+                parts.append(Gw[:, axis, 0] * d * mx + Gw[:, axis, 1] * self.aspect * d * my)
             if self.refine_k1:
-                parts.append(((fx if axis == 0 else fy) * r2 * (mx if axis == 0 else my))
-                             * self.sqrt_w)
+                parts.append(Gw[:, axis, 0] * fx * r2 * mx + Gw[:, axis, 1] * fy * r2 * my)
             per_axis += parts
         data = np.concatenate(per_axis)
         return csr_matrix((data[self._perm], self._indices, self._indptr),
                           shape=(2 * M, self.n_params))
+
+
+def block_jacobi(J: csr_matrix, prob: BAProblem) -> csr_matrix:
+    """Block-diagonal P with P_b = (J_b^T J_b + eps)^(-1/2) per camera, point and intrinsic.
+
+    Args:
+        J: [2M, n] Jacobian of `prob` at the reference point.
+        prob: the problem (for the column layout).
+    Returns:
+        [n, n] CSR matrix; J @ P has unit-scaled, decorrelated blocks.
+    """
+    F = prob.free_frames.size
+    P = prob.tracks.size
+    cam_blocks = [np.arange(3 * f, 3 * f + 3) for f in range(F)]
+    if prob.n_trans:
+        cam_blocks = [np.r_[b, prob.off_t + b] for b in cam_blocks]
+    groups = []
+    if F:
+        groups.append(np.stack(cam_blocks))
+    if P:
+        groups.append(prob.off_X + np.arange(3 * P).reshape(P, 3))
+    if prob.n_params > prob.off_f:
+        groups.append(np.arange(prob.off_f, prob.n_params)[:, None])
+    col_sq = np.asarray(J.multiply(J).sum(axis=0)).ravel()
+    rows, cols, vals = [], [], []
+    Jc = J.tocsc()
+    for idx in groups:
+        k = idx.shape[1]
+        if k == 1:
+            Pb = (1.0 / np.sqrt(np.maximum(col_sq[idx[:, 0]], 1e-300)))[:, None, None]
+        else:
+            # J_b^T J_b per block from the columns' inner products
+            H = np.zeros((idx.shape[0], k, k))
+            for a in range(k):
+                ca = Jc[:, idx[:, a]]
+                for b in range(a, k):
+                    cb = Jc[:, idx[:, b]]
+                    H[:, a, b] = H[:, b, a] = np.asarray(ca.multiply(cb).sum(axis=0)).ravel()
+            w, V = np.linalg.eigh(H)
+            w = np.maximum(w, 1e-10 * np.maximum(w[:, -1:], 1e-300))
+            Pb = (V * w[:, None, :] ** -0.5) @ np.swapaxes(V, 1, 2)
+        rows.append(np.repeat(idx, k, axis=1).ravel())
+        cols.append(np.tile(idx, (1, k)).ravel())
+        vals.append(Pb.ravel())
+    n = prob.n_params
+    return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n))
 
 
 def bundle_adjust(
@@ -335,44 +451,51 @@ def bundle_adjust(
             break
         frames = np.unique(np.r_[sub.frame, root])
         tracks = np.unique(sub.track)
+        t_start = time.perf_counter()
         prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
-                         opts.fix_translations)
-        x0 = prob.pack(t, X, cam)
+                         opts.fix_translations, opts.loss, opts.loss_scale_px)
+        x_ref = prob.pack(t, X, cam)
+        t_fixed = t
+        P = block_jacobi(prob.jacobian(x_ref, t_fixed), prob)
 
-        def fun(x, prob=prob):
+        def fun(y, prob=prob, P=P, x_ref=x_ref, t_fixed=t_fixed):
             if callback is not None:
                 callback()
-            return prob.residuals(x, t)
+            return prob.residuals(x_ref + P @ y, t_fixed)
 
-        def jac(x, prob=prob):
-            return prob.jacobian(x, t)
+        def jac(y, prob=prob, P=P, x_ref=x_ref, t_fixed=t_fixed):
+            return (prob.jacobian(x_ref + P @ y, t_fixed) @ P).tocsr()
 
         tr_options = {}
-        if opts.lsmr_max_iterations is not None and opts.tr_solver == "lsmr":
-            tr_options["maxiter"] = opts.lsmr_max_iterations
-        t0 = time.perf_counter()
-        res = least_squares(fun, x0, jac=jac, method="trf", loss=opts.loss,
-                            f_scale=opts.loss_scale_px, x_scale="jac", tr_solver=opts.tr_solver,
-                            tr_options=tr_options, max_nfev=opts.max_iterations,
-                            ftol=opts.function_tolerance, xtol=opts.parameter_tolerance,
-                            gtol=opts.gradient_tolerance, verbose=opts.verbose)
-        solve_time += time.perf_counter() - t0
+        if opts.tr_solver == "lsmr":
+            # LSMR's default tolerances stop it after a step or two on BA (the residual is
+            # dominated by noise): iterate to lsmr_max_iterations instead
+            tr_options = {"atol": opts.lsmr_tolerance, "btol": opts.lsmr_tolerance,
+                          "conlim": 0.0, "maxiter": opts.lsmr_max_iterations}
+        y0 = np.zeros(prob.n_params)
+        initial_cost = 0.5 * float(np.sum(fun(y0) ** 2))
+        res = least_squares(fun, y0, jac=jac, method="trf", loss="linear", x_scale="jac",
+                            tr_solver=opts.tr_solver, tr_options=tr_options,
+                            max_nfev=opts.max_iterations, ftol=opts.function_tolerance,
+                            xtol=opts.parameter_tolerance, gtol=opts.gradient_tolerance,
+                            verbose=opts.verbose)
+        solve_time += time.perf_counter() - t_start
         n_eval += int(res.nfev)
         status = res.message
-        Rn, tn, Xp, fx, k1 = prob.unpack(res.x, t)
-        initial_cost = robust_cost(fun(x0).reshape(-1, 2), opts.loss, opts.loss_scale_px)
+        x = x_ref + P @ res.x
+        Rn, tn, Xp, fx, k1 = prob.unpack(x, t_fixed)
         final_cost = float(res.cost)
         R, t = Rn, tn
         X[tracks] = Xp
         cam = Camera(cam.width, cam.height, fx, fx * prob.aspect, cam.cx, cam.cy, k1)
-        logger.debug("BA round %d: %d obs, %d points, cost %.4g -> %.4g, %d evals, %.2fs, f=%.2f",
+        logger.debug("BA round %d: %d obs, %d points, cost %.6g -> %.6g, %d evals, %.2fs, f=%.2f",
                      rnd, len(sub), tracks.size, initial_cost, final_cost, res.nfev,
-                     time.perf_counter() - t0, fx)
+                     time.perf_counter() - t_start, fx)
         if rnd == opts.num_rounds - 1:
             break
         err = np.full(len(obs), np.inf)
-        err[active] = np.linalg.norm(prob.residuals(res.x, t).reshape(-1, 2)
-                                     / np.maximum(prob.sqrt_w[:, None], 1e-300), axis=1)
+        err[active] = np.linalg.norm(prob.errors(x, t_fixed), axis=1) / np.maximum(
+            prob.sqrt_w, 1e-300)
         new = active & (err <= opts.max_reproj_error_px)
         if np.array_equal(new, active):
             break

@@ -131,7 +131,7 @@ def pixels_to_normalized(xy: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def normalized_to_pixels(m: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels [..., 2] from normalised image coordinates [..., 2]; inverse of pixels_to_normalized."""
+    """Pixels [..., 2] from normalised coordinates [..., 2]; inverse of pixels_to_normalized."""
     m = np.asarray(m, dtype=np.float64)
     _check_last("m", m, (2,))
     return np.stack([K[0, 0] * m[..., 0] + K[0, 2], K[1, 1] * m[..., 1] + K[1, 2]], axis=-1)
@@ -182,7 +182,7 @@ def project_points(
 
 
 def camera_centers(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Camera centres in world coordinates, c = -R^T t, from cam_from_world R [..., 3, 3], t [..., 3]."""
+    """Camera centres c = -R^T t [..., 3] in world coordinates from cam_from_world R, t."""
     return -np.einsum("...ji,...j->...i", R, t)
 
 

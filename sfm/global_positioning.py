@@ -8,14 +8,16 @@ coordinates) of point X_j in frame i gives two equations linear in X_j and t_i:
 
 Dividing by the depth z turns them into the reprojection error (x/z - m_x, y/z - m_y).
 We solve the homogeneous system in the least-squares sense with the gauge fixed by
-t_root = 0 and a mean depth of one (sum_o z_o = M), by iteratively reweighted least
-squares: weights 1 / z^2 from the previous iterate (reprojection error) times Cauchy
-weights on the pixel error (robust to outlier tracks). Unlike translation averaging from
+t_root = 0 and sum_i |t_i|^2 = 1 (the smallest eigenvector of the camera system; a
+linear depth constraint instead lets one far point take all the scale while everything
+else collapses), by iteratively reweighted least squares: weights 1 / z^2 from the
+previous iterate (reprojection error) times Cauchy weights on the pixel error (robust to
+outlier tracks). The result is rescaled to a mean depth of one. Unlike translation averaging from
 pairwise directions, this sees the spacing of cameras moving along a straight line,
 which video often does (GLOMAP's argument for joint positioning).
 
 Each iterate is exact: the points are eliminated by a Schur complement and the dense
-3F x 3F camera system is solved by Cholesky.
+3F x 3F camera system is solved by a symmetric eigendecomposition.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def global_positioning(
         root: frame whose camera centre is the origin (t_root = 0); needs a rotation.
         options: iteration count and robust schedule.
     Returns:
-        A PositioningResult. Scale: the mean depth of the observations is one.
+        A PositioningResult. Scale: the mean absolute depth of the observations is one.
     Raises:
         ValueError: root without a rotation or inconsistent shapes.
     """
@@ -117,7 +119,8 @@ def global_positioning(
     f_px = 0.5 * (K[0, 0] + K[1, 1])
     m = pixels_to_normalized(obs.xy[use], K)
     Ro = R[fr]
-    a = np.stack([Ro[:, 0] - m[:, :1] * Ro[:, 2], Ro[:, 1] - m[:, 1:] * Ro[:, 2]], axis=1)  # [M,2,3]
+    # [M, 2, 3]: coefficients of X_j in the two equations
+    a = np.stack([Ro[:, 0] - m[:, :1] * Ro[:, 2], Ro[:, 1] - m[:, 1:] * Ro[:, 2]], axis=1)
     M = len(fr)
     c = np.zeros((M, 2, 3))
     c[:, 0, 0] = 1.0

@@ -58,7 +58,8 @@ def relative_rotation_residuals_deg(
     """[P] angle in degrees between each R_rel and R[frame2] @ R[frame1].T (NaN if unknown)."""
     r = so3_log(np.nan_to_num(np.swapaxes(R[edges[:, 1]], 1, 2) @ R_rel @ R[edges[:, 0]]))
     out = np.degrees(np.linalg.norm(r, axis=1))
-    known = np.isfinite(R[edges[:, 0]]).all(axis=(1, 2)) & np.isfinite(R[edges[:, 1]]).all(axis=(1, 2))
+    finite = np.isfinite(R).all(axis=(1, 2))
+    known = finite[edges[:, 0]] & finite[edges[:, 1]]
     return np.where(known, out, np.nan)
 
 
@@ -122,11 +123,15 @@ def chordal_rotations(
         r = 3 * e + a
         c2 = col[edges[:, 1]]
         ok = c2 >= 0
-        rows.append(r[ok]); cols.append(3 * c2[ok] + a); vals.append(sw[ok])
+        rows.append(r[ok])
+        cols.append(3 * c2[ok] + a)
+        vals.append(sw[ok])
         c1 = col[edges[:, 0]]
         ok = c1 >= 0
         for b in range(3):
-            rows.append(r[ok]); cols.append(3 * c1[ok] + b); vals.append(-sw[ok] * R_rel[ok, a, b])
+            rows.append(r[ok])
+            cols.append(3 * c1[ok] + b)
+            vals.append(-sw[ok] * R_rel[ok, a, b])
     A = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                    shape=(3 * P, 3 * others.size))
     # right-hand side from the root's fixed R = I

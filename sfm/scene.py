@@ -146,6 +146,8 @@ class ImagePair:
       point moved by the rotation alone (what translation adds to a rotation).
     - rotation_only: True when a pure rotation explains the pair (parallax below threshold);
       R then comes from a rotation-only fit and t is zero.
+    - R_rotation: [3, 3] the rotation-only fit (None when no model was found).
+    - flow_px: median image displacement of the tested tracks between the two frames.
     - valid: False once a filter has rejected the pair; `reason` says why.
     - rotation_error_deg: angle between R and the averaged rotations (NaN until averaged).
     """
@@ -159,6 +161,8 @@ class ImagePair:
     inlier_tracks: np.ndarray
     parallax_px: float
     rotation_only: bool
+    flow_px: float = float("nan")
+    R_rotation: np.ndarray | None = None
     valid: bool = True
     reason: str = ""
     rotation_error_deg: float = float("nan")

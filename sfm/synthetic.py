@@ -180,7 +180,8 @@ def make_synthetic_clip(
     before = rng.exponential(mean_len / 2, n)
     after = rng.exponential(mean_len / 2, n)
     frames = np.arange(T)[None, :]
-    alive = (frames >= query[:, None] - before[:, None]) & (frames <= query[:, None] + after[:, None])
+    alive = ((frames >= query[:, None] - before[:, None])
+             & (frames <= query[:, None] + after[:, None]))
     inside = (xy[..., 0] > -0.5) & (xy[..., 0] < width - 0.5) & (xy[..., 1] > -0.5) & (
         xy[..., 1] < height - 0.5)
     visible = alive & (z > 0.1) & inside

@@ -34,9 +34,16 @@ class TriangulationOptions:
     min_tri_angle_deg: float = 1.0
     #: inlier observations a point needs
     min_track_length: int = 2
+    #: ... and this fraction of its observations (a random walk fits a few, not most)
+    min_inlier_ratio: float = 0.5
+    #: a point's mean inlier error may be at most this factor times the median over points
+    #: (the noise level, estimated from the data), and never needs to be below
+    #: `mean_error_floor_px`
+    max_mean_error_factor: float = 3.0
+    mean_error_floor_px: float = 1.0
     num_refine_iterations: int = 3
-    #: drop-outliers-and-retriangulate rounds
-    num_rounds: int = 3
+    #: drop-the-worst-observation-and-retriangulate rounds
+    num_rounds: int = 4
 
 
 @dataclass
@@ -163,7 +170,8 @@ def refine_points(
         ww = np.where(good, w, 0.0)
         H = _segment_sum(ww[:, None, None] * np.einsum("mki,mkj->mij", J, J), obs.track, n)
         g = _segment_sum(ww[:, None] * np.einsum("mki,mk->mi", J, np.nan_to_num(r)), obs.track, n)
-        ok = np.isfinite(X).all(axis=1) & (np.linalg.det(H) > 1e-300)
+        ok = np.isfinite(X).all(axis=1) & np.isfinite(H).all(axis=(1, 2))
+        ok[ok] &= np.linalg.det(H[ok]) > 1e-300
         trace = np.trace(H, axis1=1, axis2=2)
         H = H + (1e-9 * trace)[:, None, None] * np.eye(3)
         step = np.zeros_like(X)
@@ -224,8 +232,9 @@ def triangulate_tracks(
 
     Observations of frames without a pose (NaN) are ignored. A point is valid when it has
     at least `min_track_length` inlier observations (reprojection error below
-    `max_reproj_error_px`, positive depth) whose widest ray angle is `min_tri_angle_deg`
-    or more.
+    `max_reproj_error_px`, positive depth), at least `min_inlier_ratio` of its observations
+    inliers, a widest ray angle of `min_tri_angle_deg` or more, and a mean inlier error
+    within `max_mean_error_factor` times the median over points (or the floor).
 
     Args:
         R, t: [T, 3, 3], [T, 3] cam_from_world. K: [3, 3]. obs: M observations.
@@ -246,16 +255,29 @@ def triangulate_tracks(
         X = triangulate_dlt(Rf, tf, K, obs, num_tracks, w)
         X = refine_points(Rf, tf, K, obs, X, w, opts.num_refine_iterations)
         err, _ = reprojection_errors(Rf, tf, K, obs, X, k1)
-        new = posed[obs.frame] & (obs.weight > 0) & (err <= opts.max_reproj_error_px)
-        if np.array_equal(new, inlier):
+        # drop the worst inlier observation of each track whose worst error is too large
+        # (one bad observation spoils all of a track's errors, so not all above threshold)
+        e_in = np.where(inlier, err, -1.0)
+        worst = np.full(num_tracks, -1.0)
+        np.maximum.at(worst, obs.track, e_in)
+        drop = inlier & (e_in >= worst[obs.track]) & (e_in > opts.max_reproj_error_px)
+        if not drop.any():
             break
-        inlier = new
+        inlier = inlier & ~drop
     err, _ = reprojection_errors(Rf, tf, K, obs, X, k1)
     inlier = posed[obs.frame] & (obs.weight > 0) & (err <= opts.max_reproj_error_px)
     angle = triangulation_angles_deg(Rf, tf, obs, X, inlier.astype(np.float64))
     count = np.bincount(obs.track[inlier], minlength=num_tracks)
+    total = np.bincount(obs.track[posed[obs.frame] & (obs.weight > 0)], minlength=num_tracks)
     valid = (count >= opts.min_track_length) & (angle >= opts.min_tri_angle_deg)
+    valid &= count >= opts.min_inlier_ratio * total
     valid &= np.isfinite(X).all(axis=1)
+    err_sum = np.bincount(obs.track[inlier], weights=err[inlier], minlength=num_tracks)
+    mean_err = err_sum / np.maximum(count, 1)
+    if valid.any():
+        limit = max(opts.mean_error_floor_px,
+                    opts.max_mean_error_factor * float(np.median(mean_err[valid])))
+        valid &= mean_err <= limit
     inlier &= valid[obs.track]
     err = np.where(posed[obs.frame], err, np.inf)
     return TriangulationResult(points=np.where(valid[:, None], X, np.nan), valid=valid,

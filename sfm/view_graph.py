@@ -89,14 +89,17 @@ def build_view_graph(
         idx = np.flatnonzero(static_visible[:, i] & static_visible[:, j])
         if idx.size > opts.max_points_per_pair:
             idx = idx[np.linspace(0, idx.size - 1, opts.max_points_per_pair).astype(np.int64)]
-        pose = estimate_relative_pose(tracks.xy[idx, i], tracks.xy[idx, j], K, opts.relative_pose)
+        x1, x2 = tracks.xy[idx, i], tracks.xy[idx, j]
+        flow = float(np.median(np.linalg.norm(x2 - x1, axis=1)))
+        pose = estimate_relative_pose(x1, x2, K, opts.relative_pose)
         if pose is None:
-            graph.pairs.append(ImagePair(int(i), int(j), np.eye(3), np.zeros(3), int(count),
-                                         idx, np.zeros(0, np.int64), float("nan"), False, valid=False,
-                                         reason="no two-view model"))
+            graph.pairs.append(ImagePair(int(i), int(j), np.eye(3), np.zeros(3), int(count), idx,
+                                         np.zeros(0, np.int64), float("nan"), False, flow,
+                                         valid=False, reason="no two-view model"))
         else:
-            graph.pairs.append(ImagePair(int(i), int(j), pose.R, pose.t, int(count),
-                                         idx, idx[pose.inliers], pose.parallax_px, pose.rotation_only))
+            graph.pairs.append(ImagePair(int(i), int(j), pose.R, pose.t, int(count), idx,
+                                         idx[pose.inliers], pose.parallax_px, pose.rotation_only,
+                                         flow, pose.R_rotation))
         if progress is not None and (k % 50 == 0 or k == len(candidates) - 1):
             progress((k + 1) / max(len(candidates), 1))
     logger.info("view graph: %d pairs verified of %d candidates", len(graph.valid_pairs()),

@@ -42,7 +42,7 @@ def filter_pairs_by_inliers(graph: ViewGraph, min_inliers: int, min_inlier_ratio
 def filter_pairs_by_rotation_error(
     graph: ViewGraph, R_cam_from_world: np.ndarray, max_error_deg: float
 ) -> int:
-    """Record each pair's disagreement with averaged rotations; invalidate those above max_error_deg.
+    """Record each pair's disagreement with averaged rotations; invalidate those above the max.
 
     Args:
         graph: the view graph (pairs' R are cam2_from_cam1).
@@ -99,3 +99,4 @@ def track_inlier_ratio(graph: ViewGraph, num_tracks: int) -> tuple[np.ndarray, n
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.where(num_tested > 0, num_inlier / num_tested, np.nan)
     return ratio, num_tested
+

@@ -1,0 +1,91 @@
+"""Loading the tracker and running it through `models.windows.track_video` with torch."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .tracker import DatapTracker, TrackerConfig
+from .windows import TrackResult, track_video
+
+__all__ = ["DEFAULT_CHECKPOINT", "TorchBackend", "load_tracker", "save_tracker", "predict_tracks"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "datap_tracker.pt"
+
+
+def save_tracker(model: DatapTracker, path: str | Path, **extra) -> None:
+    """Write the weights and config (no optimizer) to path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(dict(config=asdict(model.config), model=model.state_dict(), **extra), path)
+
+
+def config_from_dict(data: dict) -> TrackerConfig:
+    """A TrackerConfig from a dict (unknown keys ignored, lists made tuples)."""
+    names = {f.name for f in fields(TrackerConfig)}
+    return TrackerConfig(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in data.items() if k in names})
+
+
+def load_tracker(path: str | Path = DEFAULT_CHECKPOINT) -> DatapTracker:
+    """The tracker saved at path (a `save_tracker` file or a training checkpoint), in eval mode."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    model = DatapTracker(config_from_dict(state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+class TorchBackend:
+    """`models.windows.TrackerBackend` on a torch `DatapTracker` (CPU, no grad)."""
+
+    def __init__(self, model: DatapTracker, input_size: tuple[int, int] = (256, 192),
+                 encode_batch: int = 8) -> None:
+        self.model = model.eval()
+        self.window = model.config.window
+        self.window_stride = model.config.window_stride
+        self.input_size = tuple(input_size)
+        self.encode_batch = encode_batch
+
+    @torch.inference_mode()
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        """frames [T, 3, H, W] float32 in [0, 1] -> [T, C, H/4, W/4]."""
+        n = self.encode_batch
+        out = [self.model.encoder(torch.from_numpy(np.ascontiguousarray(frames[i:i + n])))
+               for i in range(0, frames.shape[0], n)]
+        return torch.cat(out).numpy()
+
+    @torch.inference_mode()
+    def query_features(self, fmaps: np.ndarray, query_t: np.ndarray,
+                       query_xy: np.ndarray) -> np.ndarray:
+        """fmaps [T, C, h, w], query_t [N], query_xy [N, 2] -> [N, C]."""
+        f = self.model.query_features(torch.from_numpy(fmaps)[None],
+                                      torch.from_numpy(query_t.astype(np.int64))[None],
+                                      torch.from_numpy(query_xy.astype(np.float32))[None])
+        return f[0].numpy()
+
+    @torch.inference_mode()
+    def step(self, fmaps, query_feat, query_xy, query_t, coords, vis, dyn):
+        """One window (see `TrackerBackend.step`)."""
+        W, H = self.input_size
+        t = [torch.from_numpy(np.ascontiguousarray(a))[None] for a in
+             (fmaps, query_feat, query_xy.astype(np.float32), query_t.astype(np.int64),
+              coords.astype(np.float32), vis.astype(np.float32), dyn.astype(np.float32))]
+        c, v, d = self.model.step(*t, (W, H))
+        return c[-1, 0].numpy(), v[0].numpy(), d[0].numpy()
+
+
+def predict_tracks(frames: np.ndarray, queries: np.ndarray, model: DatapTracker | None = None,
+                   *, input_size: tuple[int, int] = (256, 192), backward: bool = True,
+                   num_threads: int | None = None) -> TrackResult:
+    """Track queries [N, 3] (t, x, y input px) through frames [T, H, W, 3] uint8 RGB with the
+    torch model (default: the committed checkpoint); see `models.windows.track_video`."""
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    model = model if model is not None else load_tracker()
+    return track_video(frames, queries, TorchBackend(model, input_size), backward=backward)

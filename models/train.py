@@ -1,0 +1,271 @@
+"""Training of the DATAP tracker on cached generator clips; resumable.
+
+    python -m models.train --out runs/NAME [--steps N] [--device cpu|cuda] [--resume]
+        [--resume-from models/checkpoints/datap_tracker.pt] [--threads N] [--config CFG.json]
+
+Writes ``config.json`` (the resolved configuration), ``log.jsonl`` (one JSON object per
+logged step: losses, learning rate, step time; and ``"kind": "val"`` rows with TAP-Vid
+delta_avg / OA / AJ and dynamic F1 on fixed evaluation clips) and
+``checkpoints/last.pt`` (model, optimizer, scheduler, step, RNG states; written every
+few minutes, on SIGTERM / SIGINT and at the end). ``--resume`` continues from it with the
+stored configuration (command-line --steps / --threads / --device override it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import random
+import signal
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data import SampleOptions, list_cache, load_cached_clip, make_sample
+from .evaluate import clip_scores, mean_scores
+from .losses import LossOptions, tracking_loss
+from .predictor import TorchBackend, config_from_dict, save_tracker
+from .tracker import DatapTracker, TrackerConfig
+from .windows import track_video, track_windows
+
+__all__ = ["TrainConfig", "train", "validate", "main"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (written to OUT/config.json)."""
+
+    out: str = "runs/tracker"
+    steps: int = 6000  # total optimizer steps (the cosine schedule ends here)
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    batch_size: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 2
+    cache_dir: str = "cache/train_256x192"
+    val_dir: str = "cache/eval_256x192"
+    val_clips: int = 4  # the first val_clips (one per difficulty) evaluation clips of val_dir
+    val_tracks: int = 256
+    val_every: int = 250
+    log_every: int = 10
+    checkpoint_minutes: float = 5.0
+    rescan_every: int = 100  # re-list the cache (a background generator may add clips)
+    model: TrackerConfig = field(default_factory=TrackerConfig)
+    sample: SampleOptions = field(
+        default_factory=lambda: SampleOptions(num_frames=12, num_tracks=192))
+    loss: LossOptions = field(default_factory=LossOptions)
+
+
+def _config_from_dict(data: dict) -> TrainConfig:
+    nested = {"model": config_from_dict, "sample": lambda d: SampleOptions(**d),
+              "loss": lambda d: LossOptions(**d)}
+    names = {f.name for f in fields(TrainConfig)}
+    kwargs = {k: (nested[k](v) if k in nested else v) for k, v in data.items() if k in names}
+    return TrainConfig(**kwargs)
+
+
+def _lr_factor(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _batch(clips: list[dict], rng: np.random.Generator, cfg: TrainConfig,
+           device: torch.device) -> dict[str, torch.Tensor]:
+    samples = [make_sample(clips[int(rng.integers(len(clips)))], rng, cfg.sample)
+               for _ in range(cfg.batch_size)]
+    out = {k: torch.from_numpy(np.stack([s[k] for s in samples])).to(device)
+           for k in samples[0]}
+    qt = out["query_frame"]  # [B, N]
+    gather = qt.reshape(qt.shape[0], 1, -1, 1).expand(-1, 1, -1, 2)  # [B, 1, N, 2]
+    out["query_xy"] = out["tracks"].gather(1, gather).squeeze(1)  # [B, N, 2]
+    return out
+
+
+def validate(model: DatapTracker, clips: list[dict], num_tracks: int) -> dict[str, float]:
+    """Mean delta_avg / OA / AJ / dynamic F1 of the model on clips (first num_tracks queries)."""
+    model.eval()
+    backend = TorchBackend(model, input_size=(clips[0]["frames"].shape[2],
+                                              clips[0]["frames"].shape[1]))
+    rows = []
+    for clip in clips:
+        n = min(num_tracks, clip["tracks"].shape[0])
+        tracks, qf = clip["tracks"][:n], clip["query_frame"][:n]
+        qxy = tracks[np.arange(n), qf]
+        queries = np.concatenate([qf[:, None].astype(np.float32), qxy], axis=1)
+        result = track_video(clip["frames"], queries, backend, backward=True)
+        H, W = clip["frames"].shape[1:3]
+        rows.append(clip_scores(result, tracks, clip["visible"][:n], clip["dynamic"][:n], qf,
+                                (W, H)))
+    model.train()
+    return mean_scores(rows)
+
+
+class _Stop:
+    """Set by SIGTERM / SIGINT so the loop checkpoints and exits."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum, frame) -> None:  # noqa: ARG002
+        log.warning("signal %d: checkpointing and stopping", signum)
+        self.requested = True
+
+
+def _save_checkpoint(path: Path, model, optimizer, scheduler, step: int, rng, cfg) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = dict(config=asdict(model.config), train_config=asdict(cfg), model=model.state_dict(),
+                 optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), step=step,
+                 numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+                 python_rng=random.getstate())
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None = None) -> Path:
+    """Run (or continue) training; returns the checkpoint path.
+
+    resume: continue from OUT/checkpoints/last.pt when it exists, else from resume_from
+    (a full training checkpoint elsewhere, e.g. the committed one) when given.
+    """
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoints" / "last.pt"
+    state = None
+    source = ckpt_path if ckpt_path.exists() else (Path(resume_from) if resume_from else None)
+    if resume and source is not None:
+        state = torch.load(source, map_location="cpu", weights_only=False)
+        log.info("resuming from %s at step %d", source, state["step"])
+    torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+
+    torch.manual_seed(cfg.seed)
+    model = DatapTracker(cfg.model).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, cfg))
+    rng = np.random.default_rng(cfg.seed)
+    step = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        step = int(state["step"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        random.setstate(state["python_rng"])
+
+    val_paths = list_cache(cfg.val_dir)[:cfg.val_clips]
+    val_clips = [load_cached_clip(p) for p in val_paths]
+    loaded: dict[Path, dict] = {}
+    paths: list[Path] = []
+    stop = _Stop()
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    last_ckpt = time.time()
+    logf = (out / "log.jsonl").open("a")
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", mininterval=30)
+    sums: dict[str, float] = {}
+    count = 0
+    t_start = time.time()
+    while step < cfg.steps and not stop.requested:
+        if not paths or step % cfg.rescan_every == 0:
+            paths = list_cache(cfg.cache_dir)
+            if not paths:
+                raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
+        path = paths[int(rng.integers(len(paths)))]
+        if path not in loaded:
+            loaded[path] = load_cached_clip(path)
+        t0 = time.time()
+        batch = _batch([loaded[path]], rng, cfg, device)
+        result = track_windows(model, batch["frames"], batch["query_xy"], batch["query_frame"])
+        losses = tracking_loss(result, batch["tracks"], batch["visible"], batch["dynamic"],
+                               cfg.loss)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        if torch.isfinite(grad_norm):
+            optimizer.step()
+        scheduler.step()
+        step += 1
+        bar.update(1)
+        for k, v in losses.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach())
+        sums["step_s"] = sums.get("step_s", 0.0) + time.time() - t0
+        count += 1
+        if step % cfg.log_every == 0:
+            row = dict(kind="train", step=step, lr=scheduler.get_last_lr()[0],
+                       grad_norm=float(grad_norm), clips=len(paths),
+                       wall_s=time.time() - t_start, **{k: v / count for k, v in sums.items()})
+            logf.write(json.dumps(row) + "\n")
+            logf.flush()
+            log.info("step %d loss %.3f coords %.3f vis %.3f dyn %.3f (%.2f s/step)", step,
+                     row["total"], row["coords"], row["vis"], row["dyn"], row["step_s"])
+            sums, count = {}, 0
+        if val_clips and (step % cfg.val_every == 0 or step == cfg.steps):
+            t_val = time.time()
+            scores = validate(model, val_clips, cfg.val_tracks)
+            logf.write(json.dumps(dict(kind="val", step=step, val_s=time.time() - t_val,
+                                       **scores)) + "\n")
+            logf.flush()
+            log.info("val step %d: %s", step, {k: round(v, 4) for k, v in scores.items()})
+        if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+            _save_checkpoint(ckpt_path, model, optimizer, scheduler, step, rng, cfg)
+            last_ckpt = time.time()
+    bar.close()
+    _save_checkpoint(ckpt_path, model, optimizer, scheduler, step, rng, cfg)
+    save_tracker(model, out / "checkpoints" / "weights.pt", step=step)
+    logf.close()
+    log.info("stopped at step %d; checkpoint %s", step, ckpt_path)
+    return ckpt_path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (see the module docstring)."""
+    parser = argparse.ArgumentParser(description="Train the DATAP tracker.")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--steps", type=int)
+    parser.add_argument("--device", choices=("cpu", "cuda"))
+    parser.add_argument("--threads", type=int)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--resume-from", help="full checkpoint to resume from when OUT has none "
+                        "(e.g. models/checkpoints/datap_tracker.pt); implies --resume")
+    parser.add_argument("--config", help="JSON file with TrainConfig fields")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    stored = Path(args.out) / "config.json"
+    args.resume = args.resume or bool(args.resume_from)
+    if args.resume and stored.exists():
+        cfg = _config_from_dict(json.loads(stored.read_text()))
+    elif args.resume_from:
+        state = torch.load(args.resume_from, map_location="cpu", weights_only=False)
+        cfg = _config_from_dict(state["train_config"])
+    elif args.config:
+        cfg = _config_from_dict(json.loads(Path(args.config).read_text()))
+    else:
+        cfg = TrainConfig()
+    overrides = {k: v for k, v in (("steps", args.steps), ("device", args.device),
+                                   ("threads", args.threads)) if v is not None}
+    cfg = replace(cfg, out=args.out, **overrides)
+    train(cfg, resume=args.resume, resume_from=args.resume_from)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,417 @@
+"""The global SfM controller: numbered, timed stages that run in order.
+
+    1. self_calibration     initial focal length (skipped when intrinsics are given)
+    2. view_graph           pairs, MAGSAC essential matrices, pair filters, motion checks
+    3. rotation_averaging   chordal init + L1 / Geman-McClure IRLS, rotation-error filter
+    4. global_positioning   track selection, joint cameras-and-points positioning
+    5. triangulation        multi-view triangulation with angle and cheirality checks
+    6. bundle_adjustment    robust global BA (scipy least_squares, analytic sparse Jacobian)
+    7. final_triangulation  every static track against the final cameras, inlier flags
+
+`PipelineOptions.skip` names stages to skip: self_calibration (use the focal prior),
+triangulation (BA starts from the positioning points), bundle_adjustment. The others are
+needed by every later stage.
+
+When the camera hardly moves the pipeline says so in `Reconstruction.status` instead of
+inventing a trajectory: 'static_camera' (identity poses) or 'pure_rotation' (rotations and
+focal length refined by a rotation-only BA, camera centres at the origin, no points).
+
+Gauge of the result: the first registered frame is the world frame (identity pose); the
+scale is that of global positioning (mean point depth about one).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from sfm.bundle_adjustment import BundleAdjustmentOptions, bundle_adjust
+from sfm.errors import SfmCancelled, SfmError
+from sfm.geometry import bearings_from_pixels, poses_from_rt
+from sfm.global_positioning import GlobalPositioningOptions, global_positioning
+from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
+from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
+from sfm.scene import Camera, Reconstruction, TrackSet, ViewGraph
+from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
+from sfm.threads import blas_threads
+from sfm.track_filters import TrackSelectionOptions, select_tracks
+from sfm.triangulation import TriangulationOptions, triangulate_tracks
+from sfm.view_graph import ViewGraphOptions, build_view_graph
+from sfm.view_graph_filters import (
+    filter_pairs_by_inliers,
+    filter_pairs_by_rotation_error,
+    largest_connected_component,
+    track_inlier_ratio,
+)
+
+__all__ = ["STAGES", "SKIPPABLE_STAGES", "ViewGraphFilterOptions", "MotionOptions",
+           "PipelineOptions", "reconstruct", "ProgressCallback"]
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("self_calibration", "view_graph", "rotation_averaging", "global_positioning",
+          "triangulation", "bundle_adjustment", "final_triangulation")
+SKIPPABLE_STAGES = ("self_calibration", "triangulation", "bundle_adjustment")
+
+#: progress(stage, fraction in [0, 1]); returning False stops the run (SfmCancelled)
+ProgressCallback = Callable[[str, float], "bool | None"]
+
+
+@dataclass
+class ViewGraphFilterOptions:
+    """Pair filters applied after two-view estimation and after rotation averaging."""
+
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.3
+    max_rotation_error_deg: float = 2.0
+
+
+@dataclass
+class MotionOptions:
+    """When is the camera static, or only rotating."""
+
+    #: static camera: no pair moves the static points more than this (median), pixels
+    max_static_flow_px: float = 1.0
+    #: translation observable: at least this many valid pairs with parallax
+    min_parallax_pairs: int = 5
+    #: ... and at least this fraction of the valid pairs
+    min_parallax_pair_fraction: float = 0.02
+    #: frames need this many inlier observations to count as registered
+    min_observations_per_frame: int = 10
+
+
+@dataclass
+class PipelineOptions:
+    """Options of every stage; solvers and losses are built from them when a stage runs."""
+
+    inputs: InputOptions = field(default_factory=InputOptions)
+    self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
+    view_graph: ViewGraphOptions = field(default_factory=ViewGraphOptions)
+    view_graph_filter: ViewGraphFilterOptions = field(default_factory=ViewGraphFilterOptions)
+    motion: MotionOptions = field(default_factory=MotionOptions)
+    rotation_averaging: RotationAveragingOptions = field(
+        default_factory=RotationAveragingOptions)
+    track_selection: TrackSelectionOptions = field(default_factory=TrackSelectionOptions)
+    global_positioning: GlobalPositioningOptions = field(
+        default_factory=GlobalPositioningOptions)
+    triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
+    bundle_adjustment: BundleAdjustmentOptions = field(default_factory=BundleAdjustmentOptions)
+    #: refine the focal length in BA when intrinsics are given too
+    refine_given_intrinsics: bool = False
+    #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
+    #: again with the refined focal (at most max_calibration_passes passes in all)
+    recalibration_threshold: float = 0.03
+    max_calibration_passes: int = 2
+    #: stages to skip, from SKIPPABLE_STAGES
+    skip: tuple[str, ...] = ()
+    #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
+    max_blas_threads: int | None = 1
+
+    def to_dict(self) -> dict:
+        """JSON-ready nested dict of every option."""
+        return asdict(self)
+
+
+class _Run:
+    """Stage bookkeeping: numbering, timing, progress and cancellation."""
+
+    def __init__(self, progress: ProgressCallback | None, skip: tuple[str, ...]):
+        self.progress = progress
+        self.skip = set(skip)
+        self.timings: dict[str, float] = {}
+        self._stage = ""
+
+    def report(self, fraction: float) -> None:
+        if self.progress is not None and self.progress(self._stage, float(fraction)) is False:
+            raise SfmCancelled(f"stopped by the progress callback during {self._stage}")
+
+    def stage(self, name: str):
+        run = self
+
+        class _Ctx:
+            def __enter__(self):
+                run._stage = name
+                run._t0 = time.perf_counter()
+                logger.info("stage %d/%d: %s", STAGES.index(name) + 1, len(STAGES), name)
+                run.report(0.0)
+                return self
+
+            def __exit__(self, exc_type, exc, tb):
+                run.timings[name] = run.timings.get(name, 0.0) + time.perf_counter() - run._t0
+                if exc_type is None:
+                    run.report(1.0)
+                return False
+
+        return _Ctx()
+
+
+def _check_skip(skip: tuple[str, ...]) -> None:
+    for name in skip:
+        if name not in STAGES:
+            raise ValueError(f"unknown stage {name!r}; stages are {', '.join(STAGES)}")
+        if name not in SKIPPABLE_STAGES:
+            raise ValueError(f"stage {name!r} cannot be skipped; skippable: "
+                             f"{', '.join(SKIPPABLE_STAGES)}")
+
+
+def reconstruct(
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    image_size: tuple[int, int],
+    *,
+    static_weight: np.ndarray | None = None,
+    intrinsics: Camera | np.ndarray | tuple[float, float, float, float] | None = None,
+    options: PipelineOptions | None = None,
+    progress: ProgressCallback | None = None,
+) -> Reconstruction:
+    """Camera poses, intrinsics and static 3D points from point tracks of one video.
+
+    Args:
+        tracks: [N, T, 2] pixels, x then y (OpenCV pixel-centre convention).
+        visible: [N, T] bool.
+        image_size: (width, height) in pixels.
+        static_weight: [N] or [N, T] probability in [0, 1] that a track is static (e.g.
+            1 - dynamic probability); None: all static. Observations below
+            `options.inputs.min_static_weight` are ignored, the rest weight the residuals.
+        intrinsics: known camera as a Camera, (fx, fy, cx, cy) or a 3x3 K; None: the focal
+            length is estimated and the principal point is the image centre.
+        options: stage options; defaults to `PipelineOptions()`.
+        progress: progress(stage, fraction) callback; returning False stops the run.
+    Returns:
+        A Reconstruction (see its `status`: 'ok', 'pure_rotation' or 'static_camera').
+    Raises:
+        SfmInputError: unusable input (shapes, NaN, out-of-image points, too few frames or
+            static tracks).
+        SfmError: nothing could be reconstructed (no verified frame pair).
+        SfmCancelled: the progress callback returned False.
+    """
+    opts = options or PipelineOptions()
+    _check_skip(tuple(opts.skip))
+    with blas_threads(opts.max_blas_threads):
+        return _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
+                            progress)
+
+
+def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
+                 opts: PipelineOptions, progress: ProgressCallback | None) -> Reconstruction:
+    run = _Run(progress, tuple(opts.skip))
+    ts = prepare_tracks(tracks, visible, image_size, static_weight, opts.inputs)
+    static = static_mask(ts, opts.inputs.min_static_weight)
+    W, H = ts.width, ts.height
+    T, N = ts.num_frames, ts.num_tracks
+    stats: dict = {"num_frames": T, "num_tracks": N,
+                   "num_static_tracks": int((static.sum(axis=1) >= 2).sum())}
+
+    given = parse_intrinsics(intrinsics, W, H)
+    # 1. self-calibration
+    with run.stage("self_calibration"):
+        if given is not None:
+            camera, focal_source = given, "given"
+        elif "self_calibration" in run.skip:
+            camera = Camera.centred(W, H, opts.self_calibration.prior_focal_factor * max(W, H))
+            focal_source = "default"
+        else:
+            est = estimate_focal(ts, static, opts.self_calibration)
+            camera = Camera.centred(W, H, est.focal_px)
+            focal_source = "self_calibrated" if est.source != "prior" else "default"
+            stats["self_calibration"] = {"focal_px": est.focal_px, "source": est.source,
+                                         "num_pairs": est.num_pairs, "contrast": est.contrast}
+
+    passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
+    for calibration_pass in range(max(passes, 1)):
+        stats["calibration_passes"] = calibration_pass + 1
+        # 2. view graph
+        with run.stage("view_graph"):
+            graph = build_view_graph(ts, static, camera.K, opts.view_graph, run.report)
+            vf = opts.view_graph_filter
+            filter_pairs_by_inliers(graph, vf.min_inliers, vf.min_inlier_ratio)
+            valid = graph.valid_pairs()
+            stats["num_pairs"] = len(graph.pairs)
+            stats["num_valid_pairs"] = len(valid)
+            flows = np.array([p.flow_px for p in graph.pairs if np.isfinite(p.flow_px)])
+            max_flow = float(flows.max()) if flows.size else 0.0
+            stats["max_pair_flow_px"] = max_flow
+            if max_flow < opts.motion.max_static_flow_px:
+                return _static_result(ts, camera, focal_source, graph, run, stats)
+            if not valid:
+                raise SfmError(f"no frame pair passed the two-view checks ({len(graph.pairs)} "
+                               "tried): too few static tracks in common, or too much noise")
+
+        # 3. rotation averaging
+        with run.stage("rotation_averaging"):
+            R = _average(graph, T, opts.rotation_averaging)
+            if filter_pairs_by_rotation_error(graph, R, vf.max_rotation_error_deg):
+                R = _average(graph, T, opts.rotation_averaging, init=R)
+                filter_pairs_by_rotation_error(graph, R, vf.max_rotation_error_deg)
+            component = largest_connected_component(graph)
+            R[~component] = np.nan
+            valid = graph.valid_pairs()
+            n_parallax = sum(1 for p in valid if not p.rotation_only)
+            stats["num_parallax_pairs"] = n_parallax
+            stats["num_valid_pairs_after_rotation_filter"] = len(valid)
+            translation_observable = (
+                n_parallax >= opts.motion.min_parallax_pairs
+                and n_parallax >= opts.motion.min_parallax_pair_fraction * len(valid))
+        if not translation_observable:
+            return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
+                                    stats, opts)
+
+        root = int(np.flatnonzero(component)[0])
+        # 4. global positioning
+        with run.stage("global_positioning"):
+            ratio, _ = track_inlier_ratio(graph, N)
+            usable = static & component[None, :]
+            selected = select_tracks(usable, ratio, opts.track_selection)
+            stats["num_selected_tracks"] = int(selected.sum())
+            obs = ts.observations(usable & selected[:, None])
+            pos = global_positioning(R, camera.K, obs, N, root, opts.global_positioning)
+            t = pos.t
+            R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
+            points = pos.points
+
+        # 5. triangulation
+        with run.stage("triangulation"):
+            if "triangulation" not in run.skip:
+                tri = triangulate_tracks(R, t, camera.K, obs, N, opts.triangulation)
+                points = tri.points
+                ba_obs = obs.subset(tri.obs_inlier)
+            else:
+                ba_obs = obs.subset(pos.weight > 0.5)
+            stats["num_triangulated_selected"] = int(np.isfinite(points).all(axis=1).sum())
+
+        # 6. bundle adjustment
+        with run.stage("bundle_adjustment"):
+            if "bundle_adjustment" not in run.skip:
+                ba_opts = _ba_options(opts, given)
+                ba = bundle_adjust(R, t, points, camera, ba_obs, root, ba_opts,
+                                   callback=lambda: run.report(0.5))
+                R, t, camera = ba.R, ba.t, ba.camera
+                stats["bundle_adjustment"] = {
+                    "initial_cost": ba.initial_cost, "final_cost": ba.final_cost,
+                    "num_evaluations": ba.num_evaluations, "solve_time_s": ba.solve_time_s,
+                    "num_observations": int(ba.obs_inlier.sum()), "message": ba.status}
+
+        # a focal that BA moved far from the self-calibration: redo stages 2-6 with it
+        f_start = stats.get("self_calibration", {}).get("focal_px", camera.fx)
+        if calibration_pass > 0 or "bundle_adjustment" in run.skip or (
+                abs(camera.fx / f_start - 1.0) <= opts.recalibration_threshold):
+            break
+        logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
+        camera = Camera.centred(W, H, camera.fx)
+
+    # 7. final triangulation of every static track
+    with run.stage("final_triangulation"):
+        all_obs = ts.observations(static)
+        posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        tri = triangulate_tracks(R, t, camera.K, all_obs, N, opts.triangulation, k1=camera.k1)
+        per_frame = np.bincount(all_obs.frame[tri.obs_inlier], minlength=T)
+        registered = posed & (per_frame >= opts.motion.min_observations_per_frame)
+        obs_inlier = np.zeros((N, T), bool)
+        obs_inlier[all_obs.track, all_obs.frame] = tri.obs_inlier
+        err_sum = np.bincount(all_obs.track[tri.obs_inlier], tri.error_px[tri.obs_inlier], N)
+        err_cnt = np.bincount(all_obs.track[tri.obs_inlier], minlength=N)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            point_err = np.where(err_cnt > 0, err_sum / err_cnt, np.nan)
+
+    cam_from_world = np.full((T, 4, 4), np.nan)
+    cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
+    stats["num_registered"] = int(registered.sum())
+    stats["num_points"] = int(tri.valid.sum())
+    errs = tri.error_px[tri.obs_inlier]
+    stats["median_reproj_error_px"] = float(np.median(errs)) if errs.size else float("nan")
+    message = (f"{int(registered.sum())}/{T} frames registered, {int(tri.valid.sum())} points, "
+               f"f = {camera.fx:.1f} px ({focal_source})")
+    logger.info(message)
+    return Reconstruction(cam_from_world=cam_from_world, camera=camera,
+                          points=np.where(tri.valid[:, None], tri.points, np.nan),
+                          point_inlier=tri.valid, point_error_px=point_err,
+                          observation_inlier=obs_inlier, registered=registered, status="ok",
+                          message=message, focal_source=focal_source, timings_s=run.timings,
+                          stats=stats, view_graph=graph)
+
+
+def _average(graph: ViewGraph, T: int, opts: RotationAveragingOptions,
+             init: np.ndarray | None = None) -> np.ndarray:
+    valid = graph.valid_pairs()
+    edges = np.array([[p.frame1, p.frame2] for p in valid], np.int64).reshape(-1, 2)
+    R_rel = np.array([p.R for p in valid]).reshape(-1, 3, 3)
+    weights = np.array([p.num_inliers for p in valid], np.float64)
+    return average_rotations(T, edges, R_rel, weights, opts, init=init)
+
+
+def _ba_options(opts: PipelineOptions, given: Camera | None) -> BundleAdjustmentOptions:
+    ba = BundleAdjustmentOptions(**asdict(opts.bundle_adjustment))
+    if given is not None and not opts.refine_given_intrinsics:
+        ba.refine_focal = False
+        ba.refine_k1 = False
+    return ba
+
+
+def _empty(T: int, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return (np.full((N, 3), np.nan), np.zeros(N, bool), np.full(N, np.nan),
+            np.zeros((N, T), bool))
+
+
+def _static_result(ts: TrackSet, camera: Camera, focal_source: str, graph: ViewGraph,
+                   run: _Run, stats: dict) -> Reconstruction:
+    T, N = ts.num_frames, ts.num_tracks
+    points, inl, err, obs_inl = _empty(T, N)
+    if focal_source == "self_calibrated":
+        focal_source = "default"  # nothing moved: no two-view evidence about the focal
+    message = (f"static camera: no frame pair moves the static points by "
+               f"{stats['max_pair_flow_px']:.2f} px or more; identity poses, no 3D points")
+    logger.warning(message)
+    return Reconstruction(cam_from_world=np.tile(np.eye(4), (T, 1, 1)), camera=camera,
+                          points=points, point_inlier=inl, point_error_px=err,
+                          observation_inlier=obs_inl, registered=np.ones(T, bool),
+                          status="static_camera", message=message, focal_source=focal_source,
+                          timings_s=run.timings, stats=stats, view_graph=graph)
+
+
+def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_source: str,
+                     given: Camera | None, R: np.ndarray, graph: ViewGraph, run: _Run,
+                     stats: dict, opts: PipelineOptions) -> Reconstruction:
+    """Pure rotation: refine rotations (and focal) with points as directions, t = 0."""
+    T, N = ts.num_frames, ts.num_tracks
+    posed = np.isfinite(R).all(axis=(1, 2))
+    root = int(np.flatnonzero(posed)[0])
+    t = np.where(posed[:, None], 0.0, np.nan)
+    obs = ts.observations(static & posed[None, :])
+    # each track's direction from its first observation, at unit distance
+    first = np.full(N, -1, np.int64)
+    first[obs.track[::-1]] = np.arange(len(obs))[::-1]
+    dirs = np.full((N, 3), np.nan)
+    has = first >= 0
+    b = bearings_from_pixels(obs.xy[first[has]], camera.K)
+    dirs[has] = np.einsum("nji,nj->ni", R[obs.frame[first[has]]], b)
+    with run.stage("bundle_adjustment"):
+        if "bundle_adjustment" not in run.skip:
+            ba_opts = _ba_options(opts, given)
+            ba_opts.fix_translations = True
+            # each direction keeps a free depth: cap the effort, one round
+            ba_opts.max_iterations = min(ba_opts.max_iterations, 30)
+            ba_opts.num_rounds = 1
+            ba = bundle_adjust(R, t, dirs, camera, obs, root, ba_opts,
+                               callback=lambda: run.report(0.5))
+            R, camera = ba.R, ba.camera
+            stats["bundle_adjustment"] = {"initial_cost": ba.initial_cost,
+                                          "final_cost": ba.final_cost,
+                                          "num_evaluations": ba.num_evaluations}
+    points, inl, err, obs_inl = _empty(T, N)
+    cam_from_world = np.full((T, 4, 4), np.nan)
+    cam_from_world[posed] = poses_from_rt(R[posed], np.zeros((int(posed.sum()), 3)))
+    stats["num_registered"] = int(posed.sum())
+    message = (f"pure rotation: only {stats['num_parallax_pairs']} of "
+               f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax; "
+               f"rotations and f = {camera.fx:.1f} px ({focal_source}), camera centres left at "
+               "the origin, no 3D points")
+    logger.warning(message)
+    return Reconstruction(cam_from_world=cam_from_world, camera=camera, points=points,
+                          point_inlier=inl, point_error_px=err, observation_inlier=obs_inl,
+                          registered=posed, status="pure_rotation", message=message,
+                          focal_source=focal_source, timings_s=run.timings, stats=stats,
+                          view_graph=graph)

@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+from conftest import pose_errors
+from scipy.optimize._numdiff import approx_derivative
+
+from sfm.bundle_adjustment import (
+    LOSSES,
+    BAProblem,
+    BundleAdjustmentOptions,
+    bundle_adjust,
+    loss_ratio,
+    robust_cost,
+)
+from sfm.geometry import invert_poses, so3_exp
+from sfm.inputs import prepare_tracks
+from sfm.scene import Camera
+from sfm.synthetic import make_synthetic_clip
+
+
+def _scene(seed=0, frames=8, tracks=40):
+    clip = make_synthetic_clip(seed, num_frames=frames, num_tracks=tracks, dynamic_fraction=0.0)
+    cfw = invert_poses(clip.world_from_cam)
+    ts = prepare_tracks(clip.tracks.astype(np.float64), clip.visible, clip.image_size,
+                        np.full(tracks, 0.8))
+    return clip, cfw[:, :3, :3], cfw[:, :3, 3], clip.points_world[:, 0].astype(float), ts
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+@pytest.mark.parametrize("fix_translations", [False, True])
+def test_analytic_jacobian_matches_finite_differences(loss, fix_translations):
+    clip, R, t, X, ts = _scene()
+    obs = ts.observations()
+    cam = Camera(clip.width, clip.height, 510.0, 520.0, 319.5, 239.5, k1=0.03)
+    prob = BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, True,
+                     fix_translations, loss, 0.8)
+    rng = np.random.default_rng(1)
+    x = prob.pack(t, X, cam)
+    x[:prob.n_rot] += rng.normal(0, 0.05, prob.n_rot)  # away from the linearisation point
+    x[prob.off_t:prob.off_f] += rng.normal(0, 0.01, prob.off_f - prob.off_t)
+    J = prob.jacobian(x, t).toarray()
+    J_fd = approx_derivative(lambda v: prob.residuals(v, t), x, method="3-point")
+    assert np.abs(J - J_fd).max() < 1e-5 * np.abs(J).max()
+    assert J.shape == (2 * len(obs), prob.n_params)
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_residuals_square_to_the_robust_cost(loss):
+    clip, R, t, X, ts = _scene()
+    obs = ts.observations()
+    cam = Camera.centred(clip.width, clip.height, 530.0)  # wrong focal: large errors
+    prob = BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, False, False, loss, 2.0)
+    x = prob.pack(t, X, cam)
+    assert 0.5 * np.sum(prob.residuals(x, t) ** 2) == pytest.approx(
+        robust_cost(prob.errors(x, t), loss, 2.0), rel=1e-12)
+
+
+@pytest.mark.parametrize("loss", ["huber", "soft_l1", "cauchy"])
+def test_loss_ratio_derivative(loss):
+    s = np.array([1e-6, 0.3, 0.99, 1.01, 4.0, 50.0])
+    q, dq = loss_ratio(s, loss)
+    h = 1e-7
+    q2, _ = loss_ratio(s + h, loss)
+    q1, _ = loss_ratio(s - h, loss)
+    assert np.allclose(dq, (q2 - q1) / (2 * h), atol=1e-5)
+    assert (q <= 1).all() and (q > 0).all()
+    with pytest.raises(ValueError, match="loss must be one of"):
+        loss_ratio(s, "tukey")
+
+
+def test_ba_recovers_perturbed_noiseless_scene():
+    clip, R, t, X, ts = _scene(2, frames=12, tracks=120)
+    rng = np.random.default_rng(3)
+    R0 = so3_exp(rng.normal(0, 0.003, (12, 3))) @ R
+    R0[0] = R[0]
+    t0 = t + rng.normal(0, 0.01, t.shape)
+    t0[0] = t[0]
+    X0 = X + rng.normal(0, 0.02, X.shape)
+    cam0 = Camera.centred(clip.width, clip.height, clip.K[0, 0] * 1.03)
+    res = bundle_adjust(R0, t0, X0, cam0, ts.observations(), 0,
+                        BundleAdjustmentOptions(loss="linear", num_rounds=1))
+    assert res.final_cost < 1e-8 * res.initial_cost
+    assert res.camera.fx == pytest.approx(clip.K[0, 0], rel=1e-6)
+    world_from_cam = invert_poses(np.concatenate(
+        [np.concatenate([res.R, res.t[:, :, None]], 2), np.tile([[[0, 0, 0, 1.0]]], (12, 1, 1))],
+        1))
+    rot, cmax, _ = pose_errors(world_from_cam, clip.world_from_cam)
+    assert rot < 1e-5 and cmax < 1e-6
+
+
+def test_ba_drops_outlier_observations():
+    clip, R, t, X, ts = _scene(4, frames=10, tracks=80)
+    obs = ts.observations()
+    obs.xy[::11] += 30.0
+    cam = Camera.centred(clip.width, clip.height, clip.K[0, 0])
+    res = bundle_adjust(R, t, X, cam, obs, 0, BundleAdjustmentOptions(num_rounds=2))
+    assert not res.obs_inlier[::11].any()
+    assert res.obs_inlier.mean() > 0.85
+
+
+def test_bad_options():
+    clip, R, t, X, ts = _scene()
+    cam = Camera.centred(clip.width, clip.height, 500.0)
+    with pytest.raises(ValueError, match="loss must be one of"):
+        bundle_adjust(R, t, X, cam, ts.observations(), 0, BundleAdjustmentOptions(loss="l2"))
+    R_bad = R.copy()
+    R_bad[0] = np.nan
+    with pytest.raises(ValueError, match="root frame"):
+        bundle_adjust(R_bad, t, X, cam, ts.observations(), 0)

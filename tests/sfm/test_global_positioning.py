@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+from conftest import umeyama
+
+from sfm.geometry import invert_poses
+from sfm.global_positioning import global_positioning
+from sfm.inputs import prepare_tracks
+from sfm.synthetic import make_synthetic_clip
+
+
+@pytest.mark.parametrize("motion", ["orbit", "sideways", "forward"])
+def test_exact_rotations_give_exact_centres(motion):
+    clip = make_synthetic_clip(1, num_frames=24, num_tracks=200, motion=motion)
+    cfw = invert_poses(clip.world_from_cam)
+    R = cfw[:, :3, :3]
+    ts = prepare_tracks(clip.tracks, clip.visible, clip.image_size, 1.0 - clip.dynamic)
+    obs = ts.observations(ts.static_weight > 0.5)
+    res = global_positioning(R, clip.K, obs, ts.num_tracks, root=0)
+    assert np.allclose(res.t[0], 0)
+    c_est = -np.einsum("tji,tj->ti", R, res.t)
+    c_gt = clip.world_from_cam[:, :3, 3]
+    s, Ra, ta = umeyama(c_est, c_gt)
+    extent = np.linalg.norm(c_gt.max(0) - c_gt.min(0))
+    assert np.abs((s * (Ra @ c_est.T)).T + ta - c_gt).max() / extent < 1e-4
+    assert np.median(res.error_px[np.isfinite(res.error_px)]) < 1e-2
+
+
+def test_root_needs_a_rotation():
+    R = np.full((3, 3, 3), np.nan)
+    clip = make_synthetic_clip(0, num_frames=3, num_tracks=60)
+    ts = prepare_tracks(clip.tracks, clip.visible, clip.image_size)
+    with pytest.raises(ValueError, match="root frame"):
+        global_positioning(R, clip.K, ts.observations(), ts.num_tracks, root=0)

@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+from conftest import pose_errors
+
+from sfm import (
+    SKIPPABLE_STAGES,
+    STAGES,
+    PipelineOptions,
+    SfmCancelled,
+    SfmInputError,
+    reconstruct,
+)
+from sfm.geometry import rotation_angle_deg
+from sfm.synthetic import corrupt_tracks, make_synthetic_clip
+
+
+def _run(clip, labels=None, tracks=None, **kw):
+    labels = clip.dynamic if labels is None else labels
+    tracks = clip.tracks if tracks is None else tracks
+    return reconstruct(tracks, clip.visible, clip.image_size, static_weight=1.0 - labels, **kw)
+
+
+@pytest.mark.parametrize("motion", ["orbit", "sideways", "forward", "handheld"])
+def test_noiseless_scene_is_exact(motion):
+    clip = make_synthetic_clip(0, num_frames=30, num_tracks=300, motion=motion)
+    rec = _run(clip)
+    assert rec.status == "ok" and rec.registered.all()
+    rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    assert rot < 0.01 and cmax < 1e-3
+    assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=1e-3)
+    assert rec.focal_source == "self_calibrated"
+    assert list(rec.timings_s) == list(STAGES)
+    static_pts = rec.point_inlier & ~clip.dynamic
+    assert static_pts.sum() > 0.8 * (~clip.dynamic).sum()
+    assert np.nanmedian(rec.point_error_px[static_pts]) < 0.01
+
+
+@pytest.mark.parametrize(("motion", "seed"), [("orbit", 1), ("sideways", 2), ("handheld", 3)])
+def test_noise_outliers_and_mislabels(motion, seed):
+    clip = make_synthetic_clip(seed, num_frames=40, num_tracks=500, motion=motion)
+    xy, labels, outlier = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic,
+                                         clip.image_size, seed=seed)
+    rec = _run(clip, labels, xy)
+    assert rec.status == "ok" and rec.registered.all()
+    rot, cmax, rms = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    assert rot < 0.3 and cmax < 0.01 and rms < 0.005
+    assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=0.02)
+    # outliers and wrongly labelled movers are mostly rejected
+    bad = (outlier | (clip.dynamic & ~labels)) & rec.point_inlier
+    assert bad.sum() < 0.3 * (outlier | (clip.dynamic & ~labels)).sum()
+
+
+def test_known_intrinsics_are_kept():
+    clip = make_synthetic_clip(4, num_frames=24, num_tracks=300, motion="orbit")
+    rng = np.random.default_rng(0)
+    rec = _run(clip, tracks=clip.tracks + rng.normal(0, 0.5, clip.tracks.shape),
+               intrinsics=clip.K)
+    assert rec.focal_source == "given" and rec.camera.fx == clip.K[0, 0]
+    assert "self_calibration" not in rec.stats
+    rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    assert rot < 0.2 and cmax < 0.01
+
+
+def test_pure_rotation_is_flagged():
+    clip = make_synthetic_clip(0, num_frames=30, num_tracks=300, motion="pure_rotation")
+    rng = np.random.default_rng(1)
+    rec = _run(clip, tracks=clip.tracks + rng.normal(0, 0.5, clip.tracks.shape))
+    assert rec.status == "pure_rotation"
+    assert np.allclose(rec.world_from_cam[rec.registered][:, :3, 3], 0)
+    assert not rec.point_inlier.any()
+    R_est = rec.world_from_cam[:, :3, :3]
+    R_gt = clip.world_from_cam[:, :3, :3]
+    rel_est = np.swapaxes(R_est[0], 0, 1) @ R_est[-1]
+    rel_gt = np.swapaxes(R_gt[0], 0, 1) @ R_gt[-1]
+    assert rotation_angle_deg(rel_est.T @ rel_gt) < 0.2
+    assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=0.03)
+
+
+def test_static_camera_is_flagged():
+    clip = make_synthetic_clip(0, num_frames=20, num_tracks=200, motion="static")
+    rec = _run(clip)
+    assert rec.status == "static_camera" and rec.focal_source == "default"
+    assert np.allclose(rec.cam_from_world, np.eye(4))
+    assert "static camera" in rec.message
+
+
+def test_progress_can_cancel_and_reports_stages():
+    clip = make_synthetic_clip(0, num_frames=12, num_tracks=150)
+    seen = []
+
+    def progress(stage, fraction):
+        seen.append(stage)
+        return stage != "rotation_averaging"
+
+    with pytest.raises(SfmCancelled, match="rotation_averaging"):
+        _run(clip, progress=progress)
+    assert seen[0] == "self_calibration"
+
+
+def test_skip_stages():
+    clip = make_synthetic_clip(0, num_frames=16, num_tracks=200)
+    rec = _run(clip, options=PipelineOptions(skip=SKIPPABLE_STAGES))
+    assert rec.focal_source == "default" and "bundle_adjustment" not in rec.stats
+    with pytest.raises(ValueError, match="cannot be skipped"):
+        _run(clip, options=PipelineOptions(skip=("view_graph",)))
+    with pytest.raises(ValueError, match="unknown stage"):
+        _run(clip, options=PipelineOptions(skip=("nope",)))
+
+
+def test_bad_input_errors():
+    clip = make_synthetic_clip(0, num_frames=12, num_tracks=150)
+    with pytest.raises(SfmInputError, match="all tracks are dynamic"):
+        _run(clip, labels=np.ones(150, bool))
+    with pytest.raises(SfmInputError, match="too few frames"):
+        reconstruct(clip.tracks[:, :2], clip.visible[:, :2], clip.image_size)
+
+
+def test_options_round_trip_to_dict():
+    d = PipelineOptions().to_dict()
+    assert d["bundle_adjustment"]["loss"] == "huber" and "view_graph" in d
