@@ -35,12 +35,17 @@ DIFFICULTIES = ("static", "few_movers", "many_movers", "mover_dominated")
 EVAL_SEED_BASE = 1_000_000_000
 IMAGE_SIZES = ((256, 192), (320, 240), (384, 288), (448, 336), (512, 384), (640, 480),
                (320, 192), (384, 224), (512, 288), (640, 360))
+# Evaluation seeds cycle through these camera paths (5 is coprime with the 4
+# difficulties, so any 20 consecutive evaluation seeds hold every pairing once). A
+# nearly static camera is asked for explicitly: it is a degenerate case, not a mix.
+EVAL_TRAJECTORIES = ("sideways", "forward", "orbit", "rotation_heavy", "handheld")
 _MOVER_COUNTS = {"static": (0, 0), "few_movers": (1, 3), "many_movers": (4, 8),
                  "mover_dominated": (0, 3)}
 
 
 def eval_seeds(n: int) -> list[int]:
-    """The first n evaluation seeds; their difficulties cycle through DIFFICULTIES."""
+    """The first n evaluation seeds; their difficulties cycle through DIFFICULTIES and
+    their camera paths through EVAL_TRAJECTORIES."""
     return [EVAL_SEED_BASE + i for i in range(n)]
 
 
@@ -162,8 +167,13 @@ def sample_scene(seed: int, options: ClipOptions | None = None) -> Scene:
         difficulty = DIFFICULTIES[(seed - EVAL_SEED_BASE) % len(DIFFICULTIES)]
     else:
         difficulty = DIFFICULTIES[int(rng.choice(4, p=[0.15, 0.4, 0.25, 0.2]))]
-    trajectory = options.trajectory or TRAJECTORY_KINDS[
-        int(rng.choice(len(TRAJECTORY_KINDS), p=[0.22, 0.2, 0.2, 0.13, 0.17, 0.08]))]
+    if options.trajectory:
+        trajectory = options.trajectory
+    elif is_eval_seed(seed):
+        trajectory = EVAL_TRAJECTORIES[(seed - EVAL_SEED_BASE) % len(EVAL_TRAJECTORIES)]
+    else:
+        trajectory = TRAJECTORY_KINDS[
+            int(rng.choice(len(TRAJECTORY_KINDS), p=[0.22, 0.2, 0.2, 0.13, 0.17, 0.08]))]
 
     fov_x = np.deg2rad(rng.uniform(40, 90))
     fx = (width / 2) / np.tan(fov_x / 2)

@@ -24,8 +24,10 @@ def test_train_and_eval_seeds_are_disjoint():
     # Evaluation scenes never use the (training-only) photographs.
     assert not synth.sample_scene(evals[0]).meta["photographs"]
     # Their difficulties cycle, so any 4 consecutive eval seeds cover all of them.
-    kinds = [sample_scene(s, ClipOptions(num_frames=4)).meta["difficulty"] for s in evals[:4]]
-    assert sorted(kinds) == sorted(synth.DIFFICULTIES)
+    metas = [sample_scene(s, ClipOptions(num_frames=4, render=False)).meta for s in evals[:20]]
+    assert sorted(m["difficulty"] for m in metas[:4]) == sorted(synth.DIFFICULTIES)
+    pairs = {(m["difficulty"], m["trajectory"]) for m in metas}
+    assert len(pairs) == 20  # every difficulty with every moving camera path
 
 
 def test_random_choices_stay_in_their_ranges():
