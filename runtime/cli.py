@@ -1,17 +1,21 @@
 """`datap-run`: camera poses, intrinsics and a point cloud from one video.
 
 The stages land one issue at a time; until the trained tracker ships, `--demo`
-runs what exists on a bundled synthetic clip and says plainly what is missing.
+runs what exists (the SfM stage, on the generator's ground-truth tracks) on the
+bundled synthetic clip and says plainly what is missing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 log = logging.getLogger("datap")
 
@@ -36,14 +40,51 @@ class UserError(Exception):
 
 
 def _run_demo(out_dir: Path) -> int:
+    """Generate the demo clip and run the stages that exist on it, writing out_dir."""
+    import cv2
+
+    import sfm
     import synth
+    from sfm.cli import write_outputs
+
+    from .outputs import atomic_output_dir
+    from .preview import preview_image
 
     start = time.perf_counter()
     clip = synth.generate_clip(DEMO_SEED, **DEMO_OPTIONS)
-    synth.write_clip(clip, out_dir)
     print(f"demo clip: {clip.num_frames} frames {clip.width}x{clip.height}, "
-          f"{len(clip.meta['movers'])} moving objects, written to {out_dir} "
-          f"({time.perf_counter() - start:.1f} s)")
+          f"{len(clip.meta['movers'])} moving objects ({time.perf_counter() - start:.1f} s)")
+    with atomic_output_dir(out_dir) as staging:
+        synth.write_clip(clip, staging / "clip")
+        # Until the tracker and the segmentation head ship, the generator's own tracks and
+        # dynamic labels stand in for them, so what runs for real here is the SfM stage.
+        start = time.perf_counter()
+        options = sfm.PipelineOptions()
+        rec = sfm.reconstruct(clip.tracks, clip.visible, clip.image_size,
+                              static_weight=(~clip.dynamic).astype(float), options=options)
+        sfm_s = time.perf_counter() - start
+        write_outputs(rec, staging, clip.fps, options)
+        np.savez_compressed(staging / "tracks.npz", tracks=clip.tracks, visible=clip.visible,
+                            dynamic=clip.dynamic.astype(np.float32),
+                            query_frame=clip.query_frame)
+        mid = clip.num_frames // 2
+        shown = clip.visible[:, mid]
+        picture = preview_image(clip.frames[mid], clip.tracks[shown, mid],
+                                clip.dynamic[shown].astype(float), rec.world_from_cam,
+                                rec.points[rec.point_inlier])
+        cv2.imwrite(str(staging / "preview.png"), picture[:, :, ::-1])
+        true_focal = float(clip.K[0, 0])
+        summary = dict(frames=clip.num_frames, registered=int(rec.registered.sum()),
+                       status=rec.status, focal_px=rec.camera.fx, true_focal_px=true_focal,
+                       static_points=int(rec.point_inlier.sum()), sfm_s=sfm_s,
+                       tracks_source="generator ground truth (stand-in for the tracker)",
+                       not_yet=list(NOT_YET))
+        (staging / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"SfM on the clip's ground-truth tracks: {summary['registered']}/{clip.num_frames} "
+          f"frames registered, focal {rec.camera.fx:.1f} px (true {true_focal:.1f}), "
+          f"{summary['static_points']} static points, {sfm_s:.1f} s ({rec.status})")
+    print(f"outputs in {out_dir}: poses_tum.txt, cameras.json, points.npz, tracks.npz, "
+          "preview.png, summary.json, clip/ (the generated video and its ground truth)")
     print("not there yet: " + "; ".join(NOT_YET))
     return 0
 
@@ -55,8 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("input", nargs="?", help="video file or folder of images")
     parser.add_argument("--demo", action="store_true", help="run on the bundled demo clip")
     parser.add_argument("-o", "--output", type=Path, default=None, help="output directory")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every stage")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(message)s")
     try:
         if args.demo:
             out = args.output or Path(tempfile.mkdtemp(prefix="datap-demo-"))

@@ -1,16 +1,26 @@
+import json
 import subprocess
 import sys
+
+import cv2
+import numpy as np
 
 from runtime.cli import main
 
 
-def test_demo_writes_the_bundled_clip(tmp_path, capsys):
-    assert main(["--demo", "-o", str(tmp_path / "demo")]) == 0
+def test_demo_runs_what_exists_and_says_what_does_not(tmp_path, capsys):
+    out_dir = tmp_path / "demo"
+    assert main(["--demo", "-o", str(out_dir)]) == 0
     out = capsys.readouterr().out
     assert "demo clip: 48 frames 384x288" in out
     assert "not there yet" in out  # says plainly what is missing
-    assert (tmp_path / "demo" / "video.mp4").is_file()
-    assert len(list((tmp_path / "demo" / "frames").glob("*.png"))) == 48
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["registered"] == 48 and summary["status"] == "ok"
+    assert abs(summary["focal_px"] / summary["true_focal_px"] - 1) < 0.02
+    assert len(np.loadtxt(out_dir / "poses_tum.txt")) == 48
+    assert cv2.imread(str(out_dir / "preview.png")).shape[:2] == (288, 384 + 288)
+    assert (out_dir / "clip" / "video.mp4").is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left
 
 
 def test_user_mistakes_give_one_line_and_exit_2(tmp_path):
