@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import synth
+from runtime.fusion import (
+    FusionOptions,
+    align_depth_scale_shift,
+    backproject,
+    clean_cloud,
+    dynamic_points,
+    fuse_static,
+    read_ply,
+    write_ply,
+)
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return synth.generate_clip(1_000_000_006, num_frames=10, image_size=(128, 96),
+                               num_tracks=0, difficulty="few_movers", photometric=False)
+
+
+def _gt_surface(clip, static: bool) -> np.ndarray:
+    """Dense GT points of every frame (static part, or movers only)."""
+    pts = []
+    for i in range(clip.num_frames):
+        mask = ~clip.masks[i] if static else clip.masks[i]
+        pts.append(backproject(clip.depth[i], clip.K, clip.world_from_cam[i], mask)[0])
+    return np.concatenate(pts)
+
+
+def test_scale_shift_recovered_despite_outliers():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.2, 1.0, 500)
+    target = 3.0 * depth + 0.5 + rng.normal(0, 0.002, 500)
+    target[:50] += rng.uniform(1, 5, 50)  # 10 % gross outliers
+    scale, shift, inlier = align_depth_scale_shift(depth, target)
+    assert scale == pytest.approx(3.0, rel=1e-2) and shift == pytest.approx(0.5, abs=1e-2)
+    assert not inlier[:50].any() and inlier[50:].mean() > 0.99
+    with pytest.raises(ValueError, match="at least 3"):
+        align_depth_scale_shift(np.array([1.0, np.nan]), np.array([1.0, 2.0]))
+
+
+def test_backproject_inverts_projection(clip):
+    world, pixels = backproject(clip.depth[3], clip.K, clip.world_from_cam[3], stride_px=7)
+    cam_from_world = np.linalg.inv(clip.world_from_cam[3])
+    cam = world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    proj = cam @ clip.K.T
+    np.testing.assert_allclose(proj[:, :2] / proj[:, 2:], pixels, atol=1e-6)
+
+
+def test_fused_static_cloud_lies_on_the_true_surface(clip):
+    static = ~clip.masks
+    points, colors = fuse_static(clip.frames, clip.depth, static, clip.K, clip.world_from_cam)
+    median_depth = float(np.median(clip.depth))
+    points, colors = clean_cloud(points, colors, 0.005 * median_depth)
+    assert len(points) > 2000 and colors.shape == points.shape
+    assert colors.min() >= 0 and colors.max() <= 1
+    distance, _ = cKDTree(_gt_surface(clip, static=True)).query(points)
+    assert np.median(distance) < 0.01 * median_depth
+
+
+def test_dynamic_points_lie_on_their_frames_movers(clip):
+    pts, cols, frame = dynamic_points(clip.frames, clip.depth, clip.masks, clip.K,
+                                      clip.world_from_cam, FusionOptions(dynamic_stride_px=1))
+    assert len(pts) > 0 and len(pts) == len(cols) == len(frame)
+    for i in np.unique(frame):
+        mover = backproject(clip.depth[i], clip.K, clip.world_from_cam[i], clip.masks[i])[0]
+        distance, _ = cKDTree(mover).query(pts[frame == i])
+        assert distance.max() < 1e-6  # exactly the frame's mover pixels
+    # A mover point of one frame is not on the mover of a much later frame: it moved.
+    first, last = frame.min(), frame.max()
+    later = backproject(clip.depth[last], clip.K, clip.world_from_cam[last], clip.masks[last])[0]
+    assert np.median(cKDTree(later).query(pts[frame == first])[0]) > 1e-3
+
+
+def test_ply_round_trip_keeps_frame_index(tmp_path):
+    pts = np.random.default_rng(1).normal(size=(20, 3))
+    cols = np.full((20, 3), 0.5)
+    write_ply(tmp_path / "d.ply", pts, cols, np.arange(20))
+    back = read_ply(tmp_path / "d.ply")
+    np.testing.assert_allclose(back["positions"], pts, atol=1e-6)
+    np.testing.assert_array_equal(back["frame_index"], np.arange(20))
+    write_ply(tmp_path / "s.ply", pts, cols)
+    assert "frame_index" not in read_ply(tmp_path / "s.ply")
