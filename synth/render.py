@@ -67,11 +67,13 @@ def _remap_wrap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h, w = image.shape[:2]
     k = len(x)
     rows = -(-k // _REMAP_COLS)
-    pad = rows * _REMAP_COLS - k
+    mx = np.zeros(rows * _REMAP_COLS, np.float32)
+    my = np.zeros(rows * _REMAP_COLS, np.float32)
     # Wrap first: remap's fixed-point maps overflow for coordinates beyond 32767.
-    mx = np.pad(np.mod(x, w), (0, pad)).astype(np.float32).reshape(rows, _REMAP_COLS)
-    my = np.pad(np.mod(y, h), (0, pad)).astype(np.float32).reshape(rows, _REMAP_COLS)
-    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    np.mod(x, w, out=mx[:k], casting="unsafe")
+    np.mod(y, h, out=my[:k], casting="unsafe")
+    out = cv2.remap(image, mx.reshape(rows, _REMAP_COLS), my.reshape(rows, _REMAP_COLS),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     return out.reshape(rows * _REMAP_COLS, -1)[:k]
 
 
