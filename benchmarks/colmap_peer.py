@@ -87,8 +87,9 @@ class ColmapOptions:
     # nothing with them, it needs init_max_forward_motion=1.0 (see docs/benchmarks.md)
     init_min_tri_angle_deg: float = 16.0
     init_max_forward_motion: float = 0.95
-    num_threads: int = 2  # extraction and matching; the benchmark machines are small
-    mapper_num_threads: int = 1  # multi-threaded global mapping does not repeat run to run
+    # COLMAP threads. More are faster but not repeatable: parallel extraction numbers the
+    # images in the order they finish, and the mappers' results depend on that numbering.
+    num_threads: int = 1
     random_seed: int = 0  # RANSAC in matching, and the mappers
 
     def __post_init__(self) -> None:
@@ -242,7 +243,7 @@ def extract_and_match(
 def _mapper_options(mapper: str, options: ColmapOptions) -> Any:
     if mapper == "incremental":
         pipeline = pycolmap.IncrementalPipelineOptions()
-        pipeline.num_threads = options.mapper_num_threads
+        pipeline.num_threads = options.num_threads
         pipeline.random_seed = options.random_seed
         pipeline.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
         pipeline.mapper.init_max_forward_motion = options.init_max_forward_motion
@@ -250,9 +251,9 @@ def _mapper_options(mapper: str, options: ColmapOptions) -> Any:
         pipeline.triangulation.random_seed = options.random_seed
         return pipeline
     pipeline = pycolmap.GlobalPipelineOptions()
-    pipeline.num_threads = options.mapper_num_threads
+    pipeline.num_threads = options.num_threads
     pipeline.random_seed = options.random_seed
-    pipeline.mapper.num_threads = options.mapper_num_threads
+    pipeline.mapper.num_threads = options.num_threads
     pipeline.mapper.random_seed = options.random_seed
     pipeline.mapper.rotation_averaging.random_seed = options.random_seed
     pipeline.mapper.global_positioning.random_seed = options.random_seed
@@ -453,13 +454,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--threads",
         type=int,
         default=ColmapOptions.num_threads,
-        help="feature extraction and matching threads (default %(default)s)",
-    )
-    parser.add_argument(
-        "--mapper-threads",
-        type=int,
-        default=ColmapOptions.mapper_num_threads,
-        help="mapping threads (default %(default)s: more make global mapping non-repeatable)",
+        help="COLMAP threads (default %(default)s; more are faster but not repeatable)",
     )
     parser.add_argument("--seed", type=int, default=ColmapOptions.random_seed)
     parser.add_argument(
@@ -494,7 +489,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         matcher=args.matcher,
         sequential_overlap=args.overlap,
         num_threads=args.threads,
-        mapper_num_threads=args.mapper_threads,
         random_seed=args.seed,
         init_min_tri_angle_deg=args.init_min_tri_angle_deg,
         init_max_forward_motion=args.init_max_forward_motion,
