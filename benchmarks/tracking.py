@@ -1,7 +1,8 @@
 """Point-tracking benchmark: the DATAP tracker against OpenCV pyramidal Lucas-Kanade.
 
     python benchmarks/tracking.py [--checkpoint PATH] [--clips 20] [--tracks 256]
-        [--json out/tracking/benchmark.json] [--skip-real] [--skip-speed] [--tune-lk]
+        [--json out/tracking/benchmark.json] [--skip-synth] [--skip-real] [--skip-speed]
+        [--skip-model] [--ablation] [--tune-lk]
 
 - Generated evaluation clips (eval seeds, never trained on; read from the clip cache
   ``cache/eval_256x192`` when present, else generated): TAP-Vid delta_avg, OA, AJ ("first"
@@ -173,10 +174,12 @@ def _scores(gt_tracks, gt_visible, pred_tracks, pred_visible, qf, size) -> dict[
 # ------------------------------------------------------------------------ benchmarks
 
 
-def eval_synthetic(backend, num_clips: int, num_tracks: int, lk: LKOptions) -> dict:
-    """Mean scores of both trackers over the first num_clips evaluation clips."""
+def eval_synthetic(backend, num_clips: int, num_tracks: int, lk: LKOptions | None,
+                   init: str | None = None) -> dict:
+    """Mean scores of both trackers (LK skipped when lk is None) over the first num_clips
+    evaluation clips; init: the model's window initialisation (None: as trained)."""
     import synth
-    from models.evaluate import dynamic_f1
+    from models.evaluate import dynamic_auc, dynamic_f1
     from models.windows import track_video
 
     rows = {"ours": [], "lk": []}
@@ -184,12 +187,14 @@ def eval_synthetic(backend, num_clips: int, num_tracks: int, lk: LKOptions) -> d
         clip = _eval_clip(seed)
         tracks, visible, dynamic, qf, queries = _subset(clip, num_tracks, seed)
         H, W = clip["frames"].shape[1:3]
-        lk_t, lk_v = lk_track(clip["frames"], queries, lk, backward=False)
-        rows["lk"].append(_scores(tracks, visible, lk_t, lk_v, qf, (W, H)))
+        if lk is not None:
+            lk_t, lk_v = lk_track(clip["frames"], queries, lk, backward=False)
+            rows["lk"].append(_scores(tracks, visible, lk_t, lk_v, qf, (W, H)))
         if backend is not None:
-            res = track_video(clip["frames"], queries, backend, backward=False)
+            res = track_video(clip["frames"], queries, backend, backward=False, init=init)
             row = _scores(tracks, visible, res.tracks, res.visible, qf, (W, H))
             row["dyn_f1"] = dynamic_f1(res.dynamic > 0.5, dynamic) if dynamic.any() else np.nan
+            row["dyn_auc"] = dynamic_auc(res.dynamic, dynamic)
             rows["ours"].append(row)
     return {k: _mean(v) for k, v in rows.items() if v}
 
@@ -349,6 +354,7 @@ COLUMNS: list[Column] = [
     ("aj", "AJ", ".3f"),
     ("median_err_px", "median err px", ".2f"),
     ("dyn_f1", "dyn F1", ".3f"),
+    ("dyn_auc", "dyn AUC", ".3f"),
     ("us_per_frame_track", "us/frame/track", ".1f"),
 ]
 
@@ -361,8 +367,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tracks", type=int, default=256, help="queries per generated clip")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", default=str(ROOT / "out" / "tracking" / "benchmark.json"))
+    parser.add_argument("--skip-synth", action="store_true")
     parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument("--ablation", action="store_true",
+                        help="also run the model with the other window initialisation")
     parser.add_argument("--skip-model", action="store_true", help="LK only")
     parser.add_argument("--tune-lk", action="store_true")
     args = parser.parse_args(argv)
@@ -387,10 +396,17 @@ def main(argv: list[str] | None = None) -> int:
         payload["checkpoint"] = str(ckpt)
         backend = TorchBackend(model, MODEL_SIZE)
     rows = []
-    synth_scores = eval_synthetic(backend, args.clips, args.tracks, lk)
-    payload["synthetic"] = synth_scores
-    for name, s in synth_scores.items():
-        rows.append(dict(data=f"synth eval x{s['clips']}", tracker=name, **s))
+    if not args.skip_synth:
+        synth_scores = eval_synthetic(backend, args.clips, args.tracks, lk)
+        payload["synthetic"] = synth_scores
+        for name, s in synth_scores.items():
+            rows.append(dict(data=f"synth eval x{s['clips']}", tracker=name, **s))
+    if args.ablation and backend is not None:
+        trained = backend.window_init
+        other = "copy" if trained == "lk" else "lk"
+        s = eval_synthetic(backend, args.clips, args.tracks, None, init=other)["ours"]
+        payload["ablation"] = {f"ours_init_{other}": s, "trained_init": trained}
+        rows.append(dict(data=f"synth eval x{s['clips']}", tracker=f"ours, {other} init", **s))
     if not args.skip_real:
         real_backend = None if backend is None else TorchBackend(backend.model, REAL_MODEL_SIZE)
         real = eval_badja(real_backend, lk)

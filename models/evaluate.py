@@ -10,7 +10,7 @@ from metrics.tracking import tapvid_metrics
 
 from .windows import TrackResult
 
-__all__ = ["dynamic_f1", "clip_scores", "mean_scores"]
+__all__ = ["dynamic_f1", "dynamic_auc", "clip_scores", "mean_scores"]
 
 
 def dynamic_f1(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -19,6 +19,17 @@ def dynamic_f1(pred: np.ndarray, gt: np.ndarray) -> float:
     fp = int(np.count_nonzero(pred & ~gt))
     fn = int(np.count_nonzero(~pred & gt))
     return 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) else math.nan
+
+
+def dynamic_auc(prob: np.ndarray, gt: np.ndarray) -> float:
+    """ROC AUC of dynamic probabilities prob [N] against gt [N] bool (NaN if one class only)."""
+    from scipy.stats import rankdata
+
+    pos, neg = int(np.count_nonzero(gt)), int(np.count_nonzero(~gt))
+    if pos == 0 or neg == 0:
+        return math.nan
+    ranks = rankdata(prob)
+    return float((ranks[gt].sum() - pos * (pos + 1) / 2) / (pos * neg))
 
 
 def clip_scores(result: TrackResult, gt_tracks: np.ndarray, gt_visible: np.ndarray,
@@ -35,6 +46,7 @@ def clip_scores(result: TrackResult, gt_tracks: np.ndarray, gt_visible: np.ndarr
     out = dict(delta_avg=m.average_pts_within, oa=m.occlusion_accuracy, aj=m.average_jaccard)
     if gt_dynamic is not None:
         out["dyn_f1"] = dynamic_f1(result.dynamic > 0.5, gt_dynamic.astype(bool))
+        out["dyn_auc"] = dynamic_auc(result.dynamic, gt_dynamic.astype(bool))
     return out
 
 

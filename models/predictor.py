@@ -49,6 +49,7 @@ class TorchBackend:
         self.model = model.eval()
         self.window = model.config.window
         self.window_stride = model.config.window_stride
+        self.window_init = model.config.window_init
         self.input_size = tuple(input_size)
         self.encode_batch = encode_batch
 

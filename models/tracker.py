@@ -47,6 +47,8 @@ class TrackerConfig:
     iterations: int = 4  # K refinement passes per window
     window: int = 8  # S
     window_stride: int = 4  # frames between window starts (window - overlap)
+    window_init: str = "lk"  # how a window's new frames start: "copy" the last estimate or
+    # chain OpenCV pyramidal "lk" flow from it (see models.windows.lk_seed)
     flow_freqs: int = 6  # sinusoidal frequencies of the position relative to the query
     pos_freqs: int = 6  # of the query's position in the image
     time_freqs: int = 4  # of the frame index within the window

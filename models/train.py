@@ -7,7 +7,8 @@ Writes ``config.json`` (the resolved configuration), ``log.jsonl`` (one JSON obj
 logged step: losses, learning rate, step time; and ``"kind": "val"`` rows with TAP-Vid
 delta_avg / OA / AJ and dynamic F1 on fixed evaluation clips) and
 ``checkpoints/last.pt`` (model, optimizer, scheduler, step, RNG states; written every
-few minutes, on SIGTERM / SIGINT and at the end). ``--resume`` continues from it with the
+few minutes, on SIGTERM / SIGINT and at the end) and ``checkpoints/best.pt`` (the same, at
+the best validation delta_avg + AJ of this run's log). ``--resume`` continues from it with the
 stored configuration (command-line --steps / --threads / --device override it).
 """
 
@@ -75,6 +76,35 @@ def _config_from_dict(data: dict) -> TrainConfig:
     names = {f.name for f in fields(TrainConfig)}
     kwargs = {k: (nested[k](v) if k in nested else v) for k, v in data.items() if k in names}
     return TrainConfig(**kwargs)
+
+
+def _override(cfg: TrainConfig, item: str) -> TrainConfig:
+    """cfg with one ``key=value`` (JSON value; dotted key for nested options) replaced."""
+    key, _, text = item.partition("=")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    head, _, rest = key.partition(".")
+    if head not in {f.name for f in fields(TrainConfig)}:
+        raise ValueError(f"unknown option {head!r}; valid: {[f.name for f in fields(TrainConfig)]}")
+    if rest:
+        inner = getattr(cfg, head)
+        if rest not in {f.name for f in fields(inner)}:
+            raise ValueError(f"unknown option {key!r}; valid: {[f.name for f in fields(inner)]}")
+        return replace(cfg, **{head: replace(inner, **{rest: value})})
+    return replace(cfg, **{head: value})
+
+
+def _best_score(log_path: Path) -> float:
+    """Highest delta_avg + AJ among the "val" rows of a log (-inf if none)."""
+    best = -math.inf
+    if log_path.exists():
+        for line in log_path.read_text().splitlines():
+            row = json.loads(line)
+            if row.get("kind") == "val":
+                best = max(best, row["delta_avg"] + row["aj"])
+    return best
 
 
 def _lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -225,6 +255,12 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
                                        **scores)) + "\n")
             logf.flush()
             log.info("val step %d: %s", step, {k: round(v, 4) for k, v in scores.items()})
+            score = scores["delta_avg"] + scores["aj"]
+            best_path = out / "checkpoints" / "best.pt"
+            best = _best_score(out / "log.jsonl")
+            if score >= best or not best_path.exists():
+                _save_checkpoint(best_path, model, optimizer, scheduler, step, rng, cfg)
+                log.info("best validation so far (delta_avg + AJ %.4f): %s", score, best_path)
         if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
             _save_checkpoint(ckpt_path, model, optimizer, scheduler, step, rng, cfg)
             last_ckpt = time.time()
@@ -247,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume-from", help="full checkpoint to resume from when OUT has none "
                         "(e.g. models/checkpoints/datap_tracker.pt); implies --resume")
     parser.add_argument("--config", help="JSON file with TrainConfig fields")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field, dotted for nested ones (loss.huber_delta_px=0.5)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     stored = Path(args.out) / "config.json"
@@ -263,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {k: v for k, v in (("steps", args.steps), ("device", args.device),
                                    ("threads", args.threads)) if v is not None}
     cfg = replace(cfg, out=args.out, **overrides)
+    for item in args.set:
+        cfg = _override(cfg, item)
     train(cfg, resume=args.resume, resume_from=args.resume_from)
     return 0
 

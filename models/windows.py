@@ -3,9 +3,11 @@
 Windows of S frames start every `window_stride` frames (the last one is moved back so it
 ends at the last frame); consecutive windows overlap by S - window_stride frames. A new
 window starts from the previous window's estimates: overlapping frames keep them, new
-frames copy the last estimated frame. A track enters the first window that contains its
-query frame, initialised at its query position in every frame; frames of a window before
-the query frame are not updated. The merge rule (`merge_window`) is written with indexing
+frames copy the last estimated frame, or, with ``window_init="lk"`` (`TrackerConfig`), are
+seeded by OpenCV pyramidal LK chained from it (`lk_seed`; the network then refines LK
+tracks). A track enters the first window that contains its query frame, initialised at
+its query position (LK-seeded after it); frames of a window before the query frame are
+not updated. The merge rule (`merge_window`) is written with indexing
 and ``where`` only, so the same function serves torch (training) and numpy (inference).
 
 The predictor `track_video` takes any object with the `TrackerBackend` methods, so the
@@ -21,8 +23,9 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-__all__ = ["INIT_MODES", "window_starts", "merge_window", "TrackerBackend", "TrackResult",
-           "track_windows", "track_video", "image_to_model", "model_to_image"]
+__all__ = ["INIT_MODES", "lk_seed", "to_gray", "window_starts", "merge_window",
+           "TrackerBackend", "TrackResult", "track_windows", "track_video", "image_to_model",
+           "model_to_image"]
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +86,18 @@ def track_windows(model, frames, query_xy, query_t, *, return_all: bool = True) 
     dyn_sum = torch.zeros(B, N, dtype=frames.dtype, device=frames.device)
     dyn_cnt = torch.zeros(B, N, dtype=frames.dtype, device=frames.device)
     out = dict(starts=[], coords=[], vis_logit=[], dyn_logit=[], started=[])
+    grays = ([to_gray(f) for f in frames.detach().cpu().numpy()]
+             if cfg.window_init == "lk" else None)
+    done = 0
     for start in window_starts(T, cfg.window, cfg.window_stride):
         end = min(start + cfg.window, T)
+        if grays is not None and end > done:  # LK seeding on a numpy copy of the state
+            seeded = coords.detach().cpu().numpy().copy()
+            q_np = query_t.detach().cpu().numpy()
+            for b in range(B):
+                lk_seed(grays[b], seeded[b], q_np[b], done, end)
+            coords = torch.from_numpy(seeded).to(coords)
+        done = end
         q_rel = query_t - start  # [B, N]
         c_all, v_logit, d_logit = model.step(
             fmaps[:, start:end], query_feat, query_xy, q_rel, coords[:, start:end].detach(),
@@ -111,6 +124,7 @@ class TrackerBackend(Protocol):
 
     window: int
     window_stride: int
+    window_init: str  # one of INIT_MODES
     input_size: tuple[int, int]  # (W, H) the frames are resized to
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
@@ -157,23 +171,34 @@ _LK_PARAMS = dict(winSize=(21, 21), maxLevel=2,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
 
 
-def _lk_seed(gray: list[np.ndarray], coords: np.ndarray, idx: np.ndarray, first: int,
-             end: int) -> None:
-    """Chain LK from frame first-1 to end-1 for tracks idx, writing coords[first:end, idx]."""
-    pos = coords[first - 1, idx].astype(np.float32).reshape(-1, 1, 2)
-    for t in range(first, end):
+def lk_seed(gray: list[np.ndarray], coords: np.ndarray, query_t: np.ndarray, first: int,
+            end: int) -> None:
+    """Seed frames first..end-1 by LK flow, in place: for each frame t, tracks whose query
+    frame is before t move from coords[t-1] by pyramidal LK between gray[t-1] and gray[t]
+    (kept where LK fails). gray: T uint8 [H, W] frames; coords [T, N, 2]; query_t [N]."""
+    for t in range(max(first, 1), end):
+        idx = np.flatnonzero(query_t < t)
+        if idx.size == 0:
+            continue
+        pos = np.ascontiguousarray(coords[t - 1, idx], dtype=np.float32).reshape(-1, 1, 2)
         nxt, status, _ = cv2.calcOpticalFlowPyrLK(gray[t - 1], gray[t], pos, None, **_LK_PARAMS)
         ok = status.reshape(-1) == 1
-        pos = np.where(ok[:, None, None], nxt, pos)
-        coords[t, idx] = pos.reshape(-1, 2)
+        coords[t, idx] = np.where(ok[:, None], nxt.reshape(-1, 2), pos.reshape(-1, 2))
+
+
+def to_gray(frames: np.ndarray) -> list[np.ndarray]:
+    """[T, H, W, 3] uint8 RGB, or [T, 3, H, W] float in [0, 1] -> T uint8 [H, W] grey frames."""
+    if frames.dtype != np.uint8:
+        frames = (np.clip(frames, 0, 1) * 255 + 0.5).astype(np.uint8).transpose(0, 2, 3, 1)
+    return [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in frames]
 
 
 def _forward_pass(backend: TrackerBackend, fmaps: np.ndarray, query_t: np.ndarray,
                   query_xy: np.ndarray, gray: list[np.ndarray] | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Windows over fmaps [T, C, h, w] for queries query_t [N], query_xy [N, 2] (model px).
-    gray: model-size grayscale frames; when given, the frames a window adds are seeded by
-    LK flow from the last estimated frame instead of copying it.
+    gray: model-size grey frames; when given, the frames a window adds are seeded by
+    LK flow (`lk_seed`) from the last estimated frame instead of copying it.
     Returns coords [T, N, 2], visibility probabilities [T, N], dynamic logits [N]."""
     T, N = fmaps.shape[0], query_t.shape[0]
     coords = np.repeat(query_xy[None].astype(np.float32), T, axis=0)  # [T, N, 2]
@@ -189,10 +214,8 @@ def _forward_pass(backend: TrackerBackend, fmaps: np.ndarray, query_t: np.ndarra
         active = np.flatnonzero(query_t < end)
         if active.size == 0:
             continue
-        if gray is not None and done > 0 and end > done:
-            tracked = np.flatnonzero(query_t < done)
-            if tracked.size:
-                _lk_seed(gray, coords, tracked, done, end)
+        if gray is not None and end > done:
+            lk_seed(gray, coords, query_t, done, end)
         new = active[~have_feat[active]]
         if new.size:  # sample query features once, when a track first enters a window
             query_feat[new] = backend.query_features(fmaps, query_t[new], query_xy[new])
@@ -215,7 +238,7 @@ def _forward_pass(backend: TrackerBackend, fmaps: np.ndarray, query_t: np.ndarra
 
 def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend, *,
                 backward: bool = True, visibility_threshold: float = 0.5,
-                init: str = "copy") -> TrackResult:
+                init: str | None = None) -> TrackResult:
     """Track query points through a video.
 
     frames: [T, H, W, 3] uint8 RGB; queries: [N, 3] float (t, x, y), t the query frame and
@@ -223,13 +246,15 @@ def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend
     backend.input_size. backward: also track from each query back to frame 0 (a second pass
     on the reversed video, only for queries with t > 0); otherwise frames before the query
     hold the query position and are marked not visible. init: how a window's new frames
-    start, "copy" (the last estimate, as in training) or "lk" (LK flow from it).
+    start, "copy" (the last estimate) or "lk" (LK flow from it); None: backend.window_init,
+    the mode the model was trained with.
     Returns a `TrackResult` in input-image pixels.
     """
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames: expected [T, H, W, 3], got {frames.shape}")
     if queries.ndim != 2 or queries.shape[1] != 3:
         raise ValueError(f"queries: expected [N, 3] (t, x, y), got {queries.shape}")
+    init = init or getattr(backend, "window_init", "copy")
     if init not in INIT_MODES:
         raise ValueError(f"init must be one of {INIT_MODES}, got {init!r}")
     T, H, W = frames.shape[:3]
@@ -242,7 +267,7 @@ def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend
     x = resized.astype(np.float32).transpose(0, 3, 1, 2) / 255.0  # [T, 3, h, w]
     fmaps = backend.encode(x)  # [T, C, h/4, w/4]
     qxy = image_to_model(queries[:, 1:3], (W, H), size)  # [N, 2]
-    gray = ([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in resized] if init == "lk" else None)
+    gray = to_gray(resized) if init == "lk" else None
     coords, vis, dyn_logit = _forward_pass(backend, fmaps, query_t, qxy, gray)
     before = np.arange(T)[:, None] < query_t[None]  # [T, N]
     if backward and np.any(query_t > 0):

@@ -1,5 +1,7 @@
 """Tests of the sliding-window scheduling and the numpy predictor."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from models.windows import (
     image_to_model,
     merge_window,
     model_to_image,
+    to_gray,
     track_video,
     track_windows,
     window_starts,
@@ -53,11 +56,12 @@ def test_merge_window_overlap_and_carry_forward():
     assert coords[0, :4].sum() == 0 and vis[0, 9, 0] == 0.25
 
 
-def test_numpy_schedule_matches_torch_training_schedule(tiny_config):
+@pytest.mark.parametrize("init", ["copy", "lk"])
+def test_numpy_schedule_matches_torch_training_schedule(tiny_config, init):
     """Queries start mid-clip: the numpy predictor (active tracks only) equals the batched
-    torch schedule (all tracks, masked)."""
+    torch schedule (all tracks, masked), with either window initialisation."""
     torch.manual_seed(0)
-    model = DatapTracker(tiny_config).eval()
+    model = DatapTracker(replace(tiny_config, window_init=init)).eval()
     T, N, H, W = 9, 7, 32, 48
     frames = torch.rand(1, T, 3, H, W)
     query_t = torch.tensor([[0, 1, 3, 4, 6, 8, 2]])
@@ -66,8 +70,11 @@ def test_numpy_schedule_matches_torch_training_schedule(tiny_config):
         out = track_windows(model, frames, query_xy, query_t)
     backend = TorchBackend(model, (W, H))
     fmaps = backend.encode(frames[0].numpy())
-    coords, vis, dyn = _forward_pass(backend, fmaps, query_t[0].numpy(), query_xy[0].numpy())
-    np.testing.assert_allclose(coords, out["tracks"][0].numpy(), atol=1e-4)
+    gray = to_gray(frames[0].numpy()) if init == "lk" else None
+    coords, vis, dyn = _forward_pass(backend, fmaps, query_t[0].numpy(), query_xy[0].numpy(),
+                                     gray)
+    atol = 1e-4 if init == "copy" else 2e-3  # LK amplifies float-order differences a little
+    np.testing.assert_allclose(coords, out["tracks"][0].numpy(), atol=atol)
     np.testing.assert_allclose(vis, out["vis"][0].numpy(), atol=1e-5)
     np.testing.assert_allclose(dyn, out["dyn_logit_mean"][0].numpy(), atol=1e-5)
     cfg = tiny_config
