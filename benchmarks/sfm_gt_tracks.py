@@ -113,13 +113,40 @@ def pose_errors(gt: np.ndarray, est: np.ndarray, registered: np.ndarray, fps: fl
             "ate_source": "metrics.pose",
         }
     except ImportError:
-        src, dst = est[registered, :3, 3], gt[registered, :3, 3]
-        mu_s, mu_d = src.mean(0), dst.mean(0)
-        U, D, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s) / len(src))
-        S = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
-        s = np.trace(np.diag(D) @ S) / ((src - mu_s) ** 2).sum() * len(src)
-        al = s * (src - mu_s) @ (U @ S @ Vt).T + mu_d
-        return {"ate": float(np.sqrt(((al - dst) ** 2).sum(1).mean())), "ate_source": "umeyama"}
+        return {"ate": _umeyama_ate(gt, est, registered), "ate_source": "umeyama"}
+
+
+def _umeyama_ate(gt: np.ndarray, est: np.ndarray, registered: np.ndarray) -> float:
+    """RMS camera-centre error after a Sim(3) Umeyama alignment of the registered frames."""
+    src, dst = est[registered, :3, 3], gt[registered, :3, 3]
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    U, D, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s) / len(src))
+    S = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    var = ((src - mu_s) ** 2).sum()
+    if var <= 0:
+        return float("nan")
+    s = np.trace(np.diag(D) @ S) / var * len(src)
+    al = s * (src - mu_s) @ (U @ S @ Vt).T + mu_d
+    return float(np.sqrt(((al - dst) ** 2).sum(1).mean()))
+
+
+def rotation_errors_deg(gt: np.ndarray, est: np.ndarray, registered: np.ndarray) -> dict:
+    """Camera rotation errors after the best global rotation (no translation needed).
+
+    A Sim(3) alignment of camera centres is degenerate when the centres hardly move (a
+    rotation-heavy or nearly static clip: evo raises, ATE is NaN); the orientations are
+    still comparable. R_a = argmin sum |R_a R_est_i - R_gt_i|_F (projection of
+    sum R_gt_i R_est_i^T onto SO(3)), then the angle of R_gt_i^T R_a R_est_i per frame.
+    """
+    from sfm.geometry import rotation_angle_deg
+
+    Rg, Re = gt[registered, :3, :3], est[registered, :3, :3]
+    if len(Rg) == 0:
+        return {"rot_err_mean_deg": float("nan"), "rot_err_max_deg": float("nan")}
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Rg, Re))
+    Ra = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    err = rotation_angle_deg(np.swapaxes(Rg, 1, 2) @ (Ra[None] @ Re))
+    return {"rot_err_mean_deg": float(err.mean()), "rot_err_max_deg": float(err.max())}
 
 
 def run_accuracy(clips: list, seed: int) -> list[dict]:
@@ -150,10 +177,20 @@ def run_accuracy(clips: list, seed: int) -> list[dict]:
             "time_s": wall,
             "timings_s": rec.timings_s,
         }
+        row["extent_over_depth"] = ext / depth
+        row["all_registered"] = bool(rec.registered.all())
+        if rec.status in ("ok", "pure_rotation") and rec.registered.sum() >= 3:
+            row.update(
+                rotation_errors_deg(clip.world_from_cam, rec.world_from_cam, rec.registered)
+            )
         if rec.status == "ok" and rec.registered.sum() >= 3:
             row.update(
                 pose_errors(clip.world_from_cam, rec.world_from_cam, rec.registered, clip.fps)
             )
+            if not np.isfinite(row["ate"]):  # evo's alignment refused: local Umeyama
+                row["ate_evo_failed"] = True
+                row["ate"] = _umeyama_ate(clip.world_from_cam, rec.world_from_cam,
+                                          rec.registered)
             row["ate_pct_extent"] = 100 * row["ate"] / ext if ext > 0 else float("nan")
         rows.append(row)
         logger.info("clip %d: %s", k, row)
@@ -349,15 +386,17 @@ def print_tables(result: dict) -> None:
     if acc:
         print("\n## Accuracy (unknown intrinsics; 0.5 px noise, 5% random walks, 10% mislabels)")
         print(
-            "| seed | trajectory | difficulty | frames | status | registered | ATE % extent "
-            "| focal err % | time s |"
+            "| seed | trajectory | difficulty | frames | extent / depth | status | registered "
+            "| ATE % extent | rot. err. mean / max deg | focal err % | time s |"
         )
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in acc:
             print(
                 f"| {r['seed']} | {r['trajectory']} | {r['difficulty']} | {r['frames']} | "
+                f"{_fmt(r.get('extent_over_depth'))} | "
                 f"{r['status']} | {r['registered']}/{r['frames']} | "
-                f"{_fmt(r.get('ate_pct_extent'))} | {_fmt(r['focal_err_pct'], '+.2f')} | "
+                f"{_fmt(r.get('ate_pct_extent'))} | {_fmt(r.get('rot_err_mean_deg'))} / "
+                f"{_fmt(r.get('rot_err_max_deg'))} | {_fmt(r['focal_err_pct'], '+.2f')} | "
                 f"{_fmt(r['time_s'], '.1f')} |"
             )
     for key, title in (("ba_compare", "BA vs Ceres on the pipeline's BA problem"),):

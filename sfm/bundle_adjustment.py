@@ -26,6 +26,7 @@ Jacobian blocks (x_c = R X + t camera point):
     dr/dx_c = D_pi(m) @ [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
     dx_c/dt = I,  dx_c/dX = R,  dx_c/dd = -[R X]_x J_l(d)      (left Jacobian of SO(3))
     dr/df = (d m_x, a d m_y),   dr/dk1 = (fx |m|^2 m_x, fy |m|^2 m_y)
+    dr/dcx = (1, 0),   dr/dcy = (0, 1)                      (optional principal point)
 """
 
 from __future__ import annotations
@@ -58,6 +59,13 @@ class BundleAdjustmentOptions:
     loss_scale_px: float = 1.0
     refine_focal: bool = True
     refine_k1: bool = False
+    #: refine the principal point (cx, cy) too; off by default (COLMAP's default too: it is
+    #: poorly constrained on most video), see PipelineOptions.refine_principal_point
+    refine_principal_point: bool = False
+    #: Gaussian prior on the principal point around its start (the image centre), sigma as a
+    #: fraction of max(width, height); its residuals are loss_scale_px * (c - c0) / sigma
+    #: (0: no prior)
+    principal_point_prior: float = 0.02
     #: hold every translation fixed (pure rotation: points act as directions)
     fix_translations: bool = False
     #: residual evaluations per round (least_squares max_nfev)
@@ -166,13 +174,15 @@ class BAProblem:
         tracks: [P] point indices in the problem.
         camera: initial camera; refine_focal / refine_k1 / fix_translations as in the options.
         loss, loss_scale_px: per-observation robust loss (see the module docstring).
-    The parameter vector is [d (3F'), t (3F'), X (3P), f?, k1?] with F' = free frames.
+    The parameter vector is [d (3F'), t (3F'), X (3P), f?, k1?, cx?, cy?] with F' = free
+    frames.
     """
 
     def __init__(self, R0: np.ndarray, obs: Observations, frames: np.ndarray, root: int,
                  tracks: np.ndarray, camera: Camera, refine_focal: bool, refine_k1: bool,
                  fix_translations: bool = False, loss: str = "linear",
-                 loss_scale_px: float = 1.0):
+                 loss_scale_px: float = 1.0, refine_principal_point: bool = False,
+                 principal_point_prior: float = 0.0):
         if loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
         self.loss = loss
@@ -183,6 +193,12 @@ class BAProblem:
         self.aspect = camera.fy / camera.fx
         self.refine_focal = refine_focal
         self.refine_k1 = refine_k1
+        self.refine_pp = refine_principal_point
+        sigma = principal_point_prior * max(camera.width, camera.height)
+        #: weight of the principal point prior residuals (0: none)
+        self.pp_weight = (self.loss_scale_px / sigma if refine_principal_point and sigma > 0
+                          else 0.0)
+        self.pp0 = np.array([camera.cx, camera.cy], dtype=np.float64)
         self.fix_translations = fix_translations
         T = R0.shape[0]
         self.free_frames = np.array([f for f in frames if f != root], dtype=np.int64)
@@ -199,7 +215,8 @@ class BAProblem:
         self.off_X = self.n_rot + self.n_trans
         self.off_f = self.off_X + 3 * P
         self.off_k = self.off_f + (1 if refine_focal else 0)
-        self.n_params = self.off_k + (1 if refine_k1 else 0)
+        self.off_c = self.off_k + (1 if refine_k1 else 0)
+        self.n_params = self.off_c + (2 if refine_principal_point else 0)
         self.sqrt_w = np.sqrt(obs.weight)
         self._build_pattern()
 
@@ -213,7 +230,15 @@ class BAProblem:
             x[self.off_f] = camera.fx
         if self.refine_k1:
             x[self.off_k] = camera.k1
+        if self.refine_pp:
+            x[self.off_c:self.off_c + 2] = (camera.cx, camera.cy)
         return x
+
+    def principal_point(self, x: np.ndarray) -> tuple[float, float]:
+        """(cx, cy) at x, pixels."""
+        if self.refine_pp:
+            return float(x[self.off_c]), float(x[self.off_c + 1])
+        return float(self.camera.cx), float(self.camera.cy)
 
     def unpack(self, x: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                                float, float]:
@@ -258,11 +283,19 @@ class BAProblem:
             if self.refine_k1:
                 rows.append(r)
                 cols.append(np.full(M, self.off_k))
+            if self.refine_pp:
+                for k in range(2):
+                    rows.append(r)
+                    cols.append(np.full(M, self.off_c + k))
+        self.n_prior = 2 if self.pp_weight > 0 else 0
+        if self.n_prior:  # prior rows after the observations' rows
+            rows.append(2 * M + np.arange(2))
+            cols.append(self.off_c + np.arange(2))
         rows = np.concatenate(rows)
         cols = np.concatenate(cols)
         nnz = rows.size
         pattern = coo_matrix((np.arange(1, nnz + 1, dtype=np.float64), (rows, cols)),
-                             shape=(2 * M, self.n_params)).tocsr()
+                             shape=(2 * M + self.n_prior, self.n_params)).tocsr()
         self._perm = pattern.data.astype(np.int64) - 1
         self._indices = pattern.indices.copy()
         self._indptr = pattern.indptr.copy()
@@ -279,12 +312,12 @@ class BAProblem:
     def errors(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
         """[M, 2] weighted reprojection errors e_o in pixels (before the robust loss)."""
         _, _, _, fx, k1, _, xc = self._camera_points(x, t0)
-        cam = self.camera
+        cx, cy = self.principal_point(x)
         z = xc[:, 2]
         mx, my = xc[:, 0] / z, xc[:, 1] / z
         d = 1.0 + k1 * (mx * mx + my * my)
-        u = fx * d * mx + cam.cx
-        v = fx * self.aspect * d * my + cam.cy
+        u = fx * d * mx + cx
+        v = fx * self.aspect * d * my + cy
         r = np.stack([u - self.obs.xy[:, 0], v - self.obs.xy[:, 1]], axis=1)
         return r * self.sqrt_w[:, None]
 
@@ -295,14 +328,18 @@ class BAProblem:
         return phi, dq / (phi * c2), q
 
     def residuals(self, x: np.ndarray, t0: np.ndarray) -> np.ndarray:
-        """[2M] robustified residuals phi(s_o) e_o, (u, v) interleaved per observation;
-        0.5 * |r|^2 is the robust cost."""
+        """[2M (+2)] robustified residuals phi(s_o) e_o, (u, v) interleaved per observation,
+        then the principal point prior's two residuals if any; 0.5 * |r|^2 is the cost."""
         e = self.errors(x, t0)
         phi, _, _ = self._robust(e)
-        return (phi[:, None] * e).ravel()
+        r = (phi[:, None] * e).ravel()
+        if self.n_prior:
+            prior = self.pp_weight * (np.array(self.principal_point(x)) - self.pp0)
+            r = np.concatenate([r, prior])
+        return r
 
     def jacobian(self, x: np.ndarray, t0: np.ndarray) -> csr_matrix:
-        """[2M, n_params] analytic Jacobian of `residuals` as a CSR matrix."""
+        """[2M (+2), n_params] analytic Jacobian of `residuals` as a CSR matrix."""
         R, _, _, fx, k1, RX, xc = self._camera_points(x, t0)
         o = self.obs
         M = len(o)
@@ -324,8 +361,9 @@ class BAProblem:
         Dm[:, 1, 1] = iz
         Dm[:, 1, 2] = -my * iz
         # robust loss: G = phi I + kappa e e^T applied to every 2-row block
-        xy_err = np.stack([fx * d * mx + self.camera.cx - o.xy[:, 0],
-                           fy * d * my + self.camera.cy - o.xy[:, 1]], axis=1)
+        cx, cy = self.principal_point(x)
+        xy_err = np.stack([fx * d * mx + cx - o.xy[:, 0],
+                           fy * d * my + cy - o.xy[:, 1]], axis=1)
         e = xy_err * self.sqrt_w[:, None]
         phi, kappa, _ = self._robust(e)
         G = kappa[:, None, None] * (e[:, :, None] * e[:, None, :])
@@ -350,10 +388,14 @@ class BAProblem:
                 parts.append(Gw[:, axis, 0] * d * mx + Gw[:, axis, 1] * self.aspect * d * my)
             if self.refine_k1:
                 parts.append(Gw[:, axis, 0] * fx * r2 * mx + Gw[:, axis, 1] * fy * r2 * my)
+            if self.refine_pp:
+                parts += [Gw[:, axis, 0], Gw[:, axis, 1]]
             per_axis += parts
+        if self.n_prior:
+            per_axis.append(np.full(2, self.pp_weight))
         data = np.concatenate(per_axis)
         return csr_matrix((data[self._perm], self._indices, self._indptr),
-                          shape=(2 * M, self.n_params))
+                          shape=(2 * M + self.n_prior, self.n_params))
 
 
 def block_jacobi(J: csr_matrix, prob: BAProblem) -> csr_matrix:
@@ -418,7 +460,7 @@ def bundle_adjust(
     Args:
         R: [T, 3, 3], t: [T, 3] cam_from_world (frames with NaN are left out).
         points: [N, 3] initial points (tracks with NaN are left out).
-        camera: initial camera (principal point fixed).
+        camera: initial camera (principal point fixed unless refine_principal_point).
         obs: M observations with weights (zero-weight observations are left out).
         root: frame whose pose is held fixed.
         options: loss, tolerances, rounds.
@@ -453,7 +495,8 @@ def bundle_adjust(
         tracks = np.unique(sub.track)
         t_start = time.perf_counter()
         prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
-                         opts.fix_translations, opts.loss, opts.loss_scale_px)
+                         opts.fix_translations, opts.loss, opts.loss_scale_px,
+                         opts.refine_principal_point, opts.principal_point_prior)
         x_ref = prob.pack(t, X, cam)
         t_fixed = t
         P = block_jacobi(prob.jacobian(x_ref, t_fixed), prob)
@@ -487,7 +530,8 @@ def bundle_adjust(
         final_cost = float(res.cost)
         R, t = Rn, tn
         X[tracks] = Xp
-        cam = Camera(cam.width, cam.height, fx, fx * prob.aspect, cam.cx, cam.cy, k1)
+        cx, cy = prob.principal_point(x)
+        cam = Camera(cam.width, cam.height, fx, fx * prob.aspect, cx, cy, k1)
         logger.debug("BA round %d: %d obs, %d points, cost %.6g -> %.6g, %d evals, %.2fs, f=%.2f",
                      rnd, len(sub), tracks.size, initial_cost, final_cost, res.nfev,
                      time.perf_counter() - t_start, fx)

@@ -30,7 +30,8 @@ import numpy as np
 from sfm.geometry import pixels_to_normalized
 from sfm.scene import Observations
 
-__all__ = ["GlobalPositioningOptions", "PositioningResult", "global_positioning"]
+__all__ = ["GlobalPositioningOptions", "PositioningResult", "global_positioning",
+           "resect_translations"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +47,10 @@ class GlobalPositioningOptions:
     min_observations_per_frame: int = 8
     #: tracks processed per block when forming the Schur complement (memory bound)
     block_tracks: int = 1000
+    #: frames whose fraction of inlier observations (robust weight > 0.5) ends below this
+    #: are resected from the points (see `resect_translations`); 0 disables it
+    min_frame_inlier_ratio: float = 0.5
+    resection_iterations: int = 10
 
 
 @dataclass
@@ -197,6 +202,35 @@ def global_positioning(
                      it, float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any()
                      else np.inf, 100 * np.mean(robust > 0.5), sigma)
 
+    # Frames the joint solution gave up on: on low-parallax clips its algebraic first
+    # iterate can park one camera (often the root, whose t is fixed at 0) far from the
+    # others, with all its observations outliers. Resect them from the points.
+    if opts.min_frame_inlier_ratio > 0 and F > 0:
+        inl = np.bincount(fr, weights=(robust > 0.5).astype(np.float64), minlength=T)
+        tot = np.bincount(fr, minlength=T)
+        bad = known & (inl < opts.min_frame_inlier_ratio * np.maximum(tot, 1))
+        good_pt = np.bincount(jj, weights=(robust > 0.5) & ~bad[fr], minlength=n_pts) >= 2
+        if bad.any() and bad.sum() < known.sum() / 2:
+            sel = bad[fr] & good_pt[jj]
+            t_new = resect_translations(R, m[sel], fr[sel], X[jj[sel]], T,
+                                        opts.resection_iterations,
+                                        opts.robust_scales_px[-1] / f_px)
+            ok = bad & np.isfinite(t_new).all(axis=1)
+            t[ok] = t_new[ok]
+            if ok[root]:  # back to the gauge: root camera centre at the origin
+                c_root = -R[root].T @ t[root]
+                X = X - c_root
+                t[known] = t[known] + np.einsum("tij,j->ti", R[known], c_root)
+                t[root] = 0.0
+            x_cam = np.einsum("mij,mj->mi", Ro, X[jj]) + t[fr]
+            z = x_cam[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)
+            err = np.where(z > 0, err, np.inf)
+            robust = np.where(z > 0, 1.0 / (1.0 + (err / opts.robust_scales_px[-1]) ** 2), 0.0)
+            logger.info("positioning: %d of %d frames with few inliers resected",
+                        int(ok.sum()), int(bad.sum()))
+
     t_out = np.full((T, 3), np.nan)
     t_out[known] = t[known]
     pts = np.full((num_tracks, 3), np.nan)
@@ -206,3 +240,50 @@ def global_positioning(
     w_all = np.zeros(M_all)
     w_all[use] = robust
     return PositioningResult(t=t_out, points=pts, error_px=err_all, weight=w_all)
+
+
+def resect_translations(R: np.ndarray, m: np.ndarray, frame: np.ndarray, X: np.ndarray,
+                        num_frames: int, num_iterations: int = 10,
+                        robust_scale: float = 1e-2) -> np.ndarray:
+    """Translations of frames with known rotations from known points (linear, IRLS).
+
+    Per observation (m_x, m_y) of X in frame i: (R_i X + t_i)_x - m_x (R_i X + t_i)_z = 0
+    and the same for y, linear in t_i; weights 1 / z^2 (reprojection error) times Cauchy
+    weights of scale `robust_scale` (normalised units) from the previous iterate.
+
+    Args:
+        R: [T, 3, 3] cam_from_world rotations. m: [M, 2] normalised image coordinates.
+        frame: [M] int64 frame of each observation. X: [M, 3] world point of each.
+        num_frames: T. num_iterations: IRLS iterations. robust_scale: Cauchy scale.
+    Returns:
+        [T, 3] translations (NaN for frames with fewer than 3 observations).
+    """
+    M = len(frame)
+    t = np.full((num_frames, 3), np.nan)
+    if M == 0:
+        return t
+    RX = np.einsum("mij,mj->mi", R[frame], X)  # [M, 3]
+    c = np.zeros((M, 2, 3))
+    c[:, 0, 0] = 1.0
+    c[:, 1, 1] = 1.0
+    c[:, 0, 2] = -m[:, 0]
+    c[:, 1, 2] = -m[:, 1]
+    rhs = -np.stack([RX[:, 0] - m[:, 0] * RX[:, 2], RX[:, 1] - m[:, 1] * RX[:, 2]], axis=1)
+    w = np.ones(M)
+    counts = np.bincount(frame, minlength=num_frames)
+    ok = counts >= 3
+    tt = np.zeros((num_frames, 3))
+    for _ in range(max(num_iterations, 1)):
+        A = _segment_sum(w[:, None, None] * np.einsum("mki,mkj->mij", c, c), frame, num_frames)
+        b = _segment_sum(w[:, None] * np.einsum("mki,mk->mi", c, rhs), frame, num_frames)
+        A[~ok] = np.eye(3)
+        A += 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+        tt = np.linalg.solve(A, b[..., None])[..., 0]
+        xc = RX + tt[frame]
+        z = xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(xc[:, :2] / z[:, None] - m, axis=1)
+        zpos = np.where(z > 1e-9, z, np.inf)
+        w = np.where(z > 1e-9, 1.0 / (1.0 + (e / robust_scale) ** 2) / zpos**2, 0.0)
+    t[ok] = tt[ok]
+    return t

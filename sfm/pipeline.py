@@ -1,6 +1,7 @@
 """The global SfM controller: numbered, timed stages that run in order.
 
-    1. self_calibration     initial focal length (skipped when intrinsics are given)
+    1. self_calibration     initial focal: candidates scored by a fixed-focal subset
+                            reconstruction (skipped when intrinsics are given)
     2. view_graph           pairs, MAGSAC essential matrices, pair filters, motion checks
     3. rotation_averaging   chordal init + L1 / Geman-McClure IRLS, rotation-error filter
     4. global_positioning   track selection, joint cameras-and-points positioning
@@ -25,12 +26,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from sfm.bundle_adjustment import BundleAdjustmentOptions, bundle_adjust
 from sfm.errors import SfmCancelled, SfmError
+from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
@@ -48,14 +50,15 @@ from sfm.view_graph_filters import (
     track_inlier_ratio,
 )
 
-__all__ = ["STAGES", "SKIPPABLE_STAGES", "ViewGraphFilterOptions", "MotionOptions",
-           "PipelineOptions", "reconstruct", "ProgressCallback"]
+__all__ = ["STAGES", "SKIPPABLE_STAGES", "SELF_CALIBRATION_METHODS", "ViewGraphFilterOptions",
+           "MotionOptions", "PipelineOptions", "reconstruct", "ProgressCallback"]
 
 logger = logging.getLogger(__name__)
 
 STAGES = ("self_calibration", "view_graph", "rotation_averaging", "global_positioning",
           "triangulation", "bundle_adjustment", "final_triangulation")
 SKIPPABLE_STAGES = ("self_calibration", "triangulation", "bundle_adjustment")
+SELF_CALIBRATION_METHODS = ("focal_search", "two_view")
 
 #: progress(stage, fraction in [0, 1]); returning False stops the run (SfmCancelled)
 ProgressCallback = Callable[[str, float], "bool | None"]
@@ -90,6 +93,10 @@ class PipelineOptions:
 
     inputs: InputOptions = field(default_factory=InputOptions)
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
+    focal_search: FocalSearchOptions = field(default_factory=FocalSearchOptions)
+    #: 'focal_search' (candidates scored by a subset reconstruction, see sfm.focal_search)
+    #: or 'two_view' (Mendonca-Cipolla only, see sfm.self_calibration)
+    self_calibration_method: str = "focal_search"
     view_graph: ViewGraphOptions = field(default_factory=ViewGraphOptions)
     view_graph_filter: ViewGraphFilterOptions = field(default_factory=ViewGraphFilterOptions)
     motion: MotionOptions = field(default_factory=MotionOptions)
@@ -102,6 +109,12 @@ class PipelineOptions:
     bundle_adjustment: BundleAdjustmentOptions = field(default_factory=BundleAdjustmentOptions)
     #: refine the focal length in BA when intrinsics are given too
     refine_given_intrinsics: bool = False
+    #: refine the principal point in BA with the focal (unknown intrinsics, or given and
+    #: refined), from the image centre with a weak prior (BundleAdjustmentOptions).
+    #: Off by default: on orbits it trades with the pitch of every camera (0.5 deg rotation
+    #: error on tests/sfm's orbit); on forward motion with an off-centre principal point it
+    #: removes a few percent of focal bias (synth eval clip 4: +3.2 % -> +1.8 %)
+    refine_principal_point: bool = False
     #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
     #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
@@ -191,6 +204,9 @@ def reconstruct(
     """
     opts = options or PipelineOptions()
     _check_skip(tuple(opts.skip))
+    if opts.self_calibration_method not in SELF_CALIBRATION_METHODS:
+        raise ValueError(f"self_calibration_method must be one of {SELF_CALIBRATION_METHODS}, "
+                         f"got {opts.self_calibration_method!r}")
     with blas_threads(opts.max_blas_threads):
         return _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
                             progress)
@@ -216,10 +232,27 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             focal_source = "default"
         else:
             est = estimate_focal(ts, static, opts.self_calibration)
-            camera = Camera.centred(W, H, est.focal_px)
-            focal_source = "self_calibrated" if est.source != "prior" else "default"
-            stats["self_calibration"] = {"focal_px": est.focal_px, "source": est.source,
-                                         "num_pairs": est.num_pairs, "contrast": est.contrast}
+            focal, source = est.focal_px, est.source
+            stats["self_calibration"] = {"two_view_focal_px": est.focal_px,
+                                         "two_view_source": est.source, "num_pairs": est.num_pairs,
+                                         "contrast": est.contrast}
+            # rotation-dominated clips (homography source): the search needs parallax
+            if opts.self_calibration_method == "focal_search" and est.source != "homography":
+                extra = (est.focal_px,) if est.source != "prior" else ()
+
+                def subset(sub: TrackSet, cam: Camera, refine: bool) -> Reconstruction:
+                    run.report(0.5)  # lets the progress callback stop the search
+                    return _reconstruct_subset(sub, cam, refine, opts)
+
+                fs = search_focal(ts, static, subset, opts.focal_search, extra)
+                stats["self_calibration"]["focal_search"] = {
+                    "candidates_px": fs.candidates_px.tolist(), "scores": fs.scores.tolist(),
+                    "best_index": fs.best_index, "refined": fs.refined}
+                if np.isfinite(fs.focal_px):
+                    focal, source = fs.focal_px, "focal_search"
+            camera = Camera.centred(W, H, focal)
+            focal_source = "self_calibrated" if source != "prior" else "default"
+            stats["self_calibration"].update(focal_px=focal, source=source)
 
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
     for calibration_pass in range(max(passes, 1)):
@@ -301,7 +334,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 abs(camera.fx / f_start - 1.0) <= opts.recalibration_threshold):
             break
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
-        camera = Camera.centred(W, H, camera.fx)
+        camera = Camera(W, H, camera.fx, camera.fy, camera.cx, camera.cy)
 
     # 7. final triangulation of every static track
     with run.stage("final_triangulation"):
@@ -334,6 +367,23 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                           stats=stats, view_graph=graph)
 
 
+def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
+                        opts: PipelineOptions) -> Reconstruction:
+    """The pipeline on a focal-search subset with a given camera (see sfm.focal_search)."""
+    fs = opts.focal_search
+    ba = BundleAdjustmentOptions(**asdict(opts.bundle_adjustment))
+    ba.max_iterations = min(ba.max_iterations, fs.max_ba_iterations)
+    ba.num_rounds = min(ba.num_rounds, fs.ba_rounds)
+    # no triangulation-angle check: it passes more points at short focals (wider rays),
+    # which would bias the scores towards them
+    tri = replace(opts.triangulation, min_tri_angle_deg=0.0)
+    sub_opts = replace(opts, bundle_adjustment=ba, triangulation=tri,
+                       refine_given_intrinsics=refine_focal,
+                       max_calibration_passes=1, skip=(), max_blas_threads=None)
+    return _reconstruct(sub.xy, sub.visible, (sub.width, sub.height), sub.static_weight,
+                        camera, sub_opts, None)
+
+
 def _average(graph: ViewGraph, T: int, opts: RotationAveragingOptions,
              init: np.ndarray | None = None) -> np.ndarray:
     valid = graph.valid_pairs()
@@ -345,9 +395,11 @@ def _average(graph: ViewGraph, T: int, opts: RotationAveragingOptions,
 
 def _ba_options(opts: PipelineOptions, given: Camera | None) -> BundleAdjustmentOptions:
     ba = BundleAdjustmentOptions(**asdict(opts.bundle_adjustment))
+    ba.refine_principal_point = ba.refine_principal_point or opts.refine_principal_point
     if given is not None and not opts.refine_given_intrinsics:
         ba.refine_focal = False
         ba.refine_k1 = False
+        ba.refine_principal_point = False
     return ba
 
 
@@ -392,6 +444,7 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
         if "bundle_adjustment" not in run.skip:
             ba_opts = _ba_options(opts, given)
             ba_opts.fix_translations = True
+            ba_opts.refine_principal_point = False  # keep the rotation-only BA small
             # each direction keeps a free depth: cap the effort, one round
             ba_opts.max_iterations = min(ba_opts.max_iterations, 30)
             ba_opts.num_rounds = 1

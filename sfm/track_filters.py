@@ -18,6 +18,9 @@ class TrackSelectionOptions:
     min_pair_inlier_ratio: float = 0.5
     #: at most this many tracks (the longest), then more where frames lack coverage
     max_tracks: int = 2500
+    #: ... and at most this many observations in all (long clips: the longest tracks fill
+    #: the budget; BA time grows with it, the final triangulation adds the rest)
+    max_observations: int = 100_000
     #: each frame should see at least this many selected tracks
     min_tracks_per_frame: int = 60
 
@@ -30,7 +33,8 @@ def select_tracks(
     """Choose the tracks for the global solvers.
 
     Tracks rejected by the two-view checks (ratio below `min_pair_inlier_ratio`) go first;
-    of the rest, the longest `max_tracks` are kept, then for every frame with fewer than
+    of the rest, the longest `max_tracks` are kept (fewer when their observations exceed
+    `max_observations`), then for every frame with fewer than
     `min_tracks_per_frame` selected tracks the longest unselected tracks seen there are added.
 
     Args:
@@ -51,7 +55,9 @@ def select_tracks(
     order = np.argsort(-score, kind="stable")
     order = order[score[order] > 0]
     selected = np.zeros(usable.shape[0], bool)
-    selected[order[:opts.max_tracks]] = True
+    n_keep = min(opts.max_tracks, int(np.searchsorted(np.cumsum(length[order]),
+                                                      opts.max_observations, side="right")))
+    selected[order[:max(n_keep, 1)]] = True
     per_frame = usable[selected].sum(axis=0)
     for frame in np.flatnonzero(per_frame < opts.min_tracks_per_frame):
         need = opts.min_tracks_per_frame - int(usable[selected, frame].sum())

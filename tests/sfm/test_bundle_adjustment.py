@@ -32,7 +32,9 @@ def test_analytic_jacobian_matches_finite_differences(loss, fix_translations):
     obs = ts.observations()
     cam = Camera(clip.width, clip.height, 510.0, 520.0, 319.5, 239.5, k1=0.03)
     prob = BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, True,
-                     fix_translations, loss, 0.8)
+                     fix_translations, loss, 0.8, refine_principal_point=True,
+                     principal_point_prior=0.02)
+    assert prob.principal_point(prob.pack(t, X, cam)) == (319.5, 239.5)
     rng = np.random.default_rng(1)
     x = prob.pack(t, X, cam)
     x[:prob.n_rot] += rng.normal(0, 0.05, prob.n_rot)  # away from the linearisation point
@@ -40,7 +42,7 @@ def test_analytic_jacobian_matches_finite_differences(loss, fix_translations):
     J = prob.jacobian(x, t).toarray()
     J_fd = approx_derivative(lambda v: prob.residuals(v, t), x, method="3-point")
     assert np.abs(J - J_fd).max() < 1e-5 * np.abs(J).max()
-    assert J.shape == (2 * len(obs), prob.n_params)
+    assert J.shape == (2 * len(obs) + 2, prob.n_params)
 
 
 @pytest.mark.parametrize("loss", LOSSES)
@@ -106,3 +108,20 @@ def test_bad_options():
     R_bad[0] = np.nan
     with pytest.raises(ValueError, match="root frame"):
         bundle_adjust(R_bad, t, X, cam, ts.observations(), 0)
+
+
+def test_ba_recovers_an_offset_principal_point():
+    clip, R, t, X, ts = _scene(frames=12, tracks=150)
+    obs = ts.observations()
+    # tracks of a camera whose principal point is 12 px right, 8 px below the centre
+    true = Camera(clip.width, clip.height, clip.K[0, 0], clip.K[1, 1], clip.K[0, 2] + 12.0,
+                  clip.K[1, 2] + 8.0)
+    xc = np.einsum("mij,mj->mi", R[obs.frame], X[obs.track]) + t[obs.frame]
+    obs.xy = xc[:, :2] / xc[:, 2:] * true.fx + np.array([true.cx, true.cy])
+    start = Camera.centred(clip.width, clip.height, 1.02 * clip.K[0, 0])
+    opts = BundleAdjustmentOptions(refine_principal_point=True, principal_point_prior=0.0,
+                                   num_rounds=1, max_iterations=100)
+    res = bundle_adjust(R, t, X, start, obs, 0, opts)
+    assert res.camera.cx == pytest.approx(true.cx, abs=0.5)
+    assert res.camera.cy == pytest.approx(true.cy, abs=0.5)
+    assert res.camera.fx == pytest.approx(true.fx, rel=2e-3)

@@ -31,3 +31,22 @@ def test_root_needs_a_rotation():
     ts = prepare_tracks(clip.tracks, clip.visible, clip.image_size)
     with pytest.raises(ValueError, match="root frame"):
         global_positioning(R, clip.K, ts.observations(), ts.num_tracks, root=0)
+
+
+def test_resect_translations_recovers_known_translations():
+    from sfm.geometry import so3_exp
+    from sfm.global_positioning import resect_translations
+
+    rng = np.random.default_rng(0)
+    R = so3_exp(rng.normal(0, 0.1, (3, 3)))
+    t_true = rng.normal(0, 0.5, (3, 3))
+    X = rng.uniform([-2, -2, 6], [2, 2, 12], (40, 3))
+    frame = np.repeat(np.arange(3), 40)
+    Xo = np.tile(X, (3, 1))
+    xc = np.einsum("mij,mj->mi", R[frame], Xo) + t_true[frame]
+    m = xc[:, :2] / xc[:, 2:]
+    m[5] += 0.2  # one outlier observation
+    t = resect_translations(R, m, frame, Xo, 4)
+    assert np.allclose(t[1:3], t_true[1:], atol=1e-8)
+    assert np.allclose(t[0], t_true[0], atol=2e-3)  # the outlier is down-weighted, not out
+    assert np.isnan(t[3]).all()  # no observations

@@ -105,6 +105,19 @@ def test_skip_stages():
         _run(clip, options=PipelineOptions(skip=("view_graph",)))
     with pytest.raises(ValueError, match="unknown stage"):
         _run(clip, options=PipelineOptions(skip=("nope",)))
+    with pytest.raises(ValueError, match="self_calibration_method must be one of"):
+        _run(clip, options=PipelineOptions(self_calibration_method="kruppa"))
+
+
+def test_focal_search_is_recorded_and_two_view_still_available():
+    clip = make_synthetic_clip(2, num_frames=24, num_tracks=250, motion="orbit")
+    rec = _run(clip)
+    sc = rec.stats["self_calibration"]
+    assert sc["source"] == "focal_search" and len(sc["focal_search"]["scores"]) >= 12
+    assert sc["focal_px"] == pytest.approx(clip.K[0, 0], rel=0.03)
+    rec2 = _run(clip, options=PipelineOptions(self_calibration_method="two_view"))
+    assert rec2.stats["self_calibration"]["source"] == "fundamental"
+    assert "focal_search" not in rec2.stats["self_calibration"]
 
 
 def test_bad_input_errors():

@@ -18,3 +18,10 @@ def test_select_tracks_caps_and_covers_frames():
     assert 100 <= sel.sum() <= 130
     with pytest.raises(ValueError, match="pair_inlier_ratio"):
         select_tracks(usable, ratio[:5])
+
+
+def test_select_tracks_caps_observations():
+    usable = np.ones((300, 50), bool)
+    sel = select_tracks(usable, np.ones(300), TrackSelectionOptions(
+        max_tracks=200, max_observations=2000, min_tracks_per_frame=10))
+    assert sel.sum() == 40  # 40 tracks x 50 frames fill the 2,000-observation budget
