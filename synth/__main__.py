@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from runtime.outputs import atomic_output_dir
 
 from .clip import write_clip
 from .generate import DIFFICULTIES, ClipOptions, generate_clip
@@ -54,17 +54,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     start = time.perf_counter()
     clip = generate_clip(args.seed, options)
-    # Write next to the destination and rename, so a failure leaves nothing half-written.
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".synth-", dir=args.out.parent))
-    try:
+    with atomic_output_dir(args.out) as staging:  # a failure leaves nothing half-written
         write_clip(clip, staging, video=not args.no_video)
-        if args.out.exists():
-            shutil.rmtree(args.out)
-        staging.rename(args.out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     meta = clip.meta
     print(f"{args.out}: seed {args.seed} ({meta['split']}), {clip.num_frames} frames "
           f"{clip.width}x{clip.height}, {meta['difficulty']}, {meta['trajectory']} camera, "

@@ -40,7 +40,7 @@ def test_cli_writes_every_file(tmp_path):
     tracks = np.load(out / "tracks.npz")
     assert tracks["tracks"].shape == (40, 5, 2)
     assert len(np.loadtxt(out / "gt_poses_tum.txt")) == 5
-    assert not list(tmp_path.glob(".synth-*"))  # no staging folder left behind
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left
 
 
 def test_cli_refuses_bad_input_without_traceback(tmp_path):
