@@ -18,6 +18,7 @@ from .primitives import signed_distance
 from .render import (
     camera_directions,
     cast_rays,
+    pixel_directions,
     render_frame,
     sample_queries,
     track_ground_truth,
@@ -119,8 +120,7 @@ def _max_mover_coverage(scene: Scene, grid: tuple[int, int] = (24, 18)) -> float
     xs = np.linspace(0, scene.width - 1, grid[0])
     ys = np.linspace(0, scene.height - 1, grid[1])
     gx, gy = np.meshgrid(xs, ys)
-    dirs = np.column_stack([(gx.ravel() - scene.K[0, 2]) / scene.K[0, 0],
-                            (gy.ravel() - scene.K[1, 2]) / scene.K[1, 1], np.ones(gx.size)])
+    dirs = pixel_directions(scene.K, np.stack([gx.ravel(), gy.ravel()], axis=1))
     _, owner_object = scene.flat_parts()
     part_dynamic = scene.dynamic_objects[owner_object]
     worst = 0.0

@@ -18,7 +18,7 @@ from .primitives import bounding_radius, intersect, surface_attributes
 from .scene import Part, Scene
 from .textures import Texture
 
-__all__ = ["RenderedFrame", "camera_directions", "render_frame", "cast_rays",
+__all__ = ["RenderedFrame", "camera_directions", "pixel_directions", "render_frame", "cast_rays",
            "sample_queries", "track_ground_truth"]
 
 _NEAR_M = 0.01
@@ -34,10 +34,17 @@ class RenderedFrame:
     part: np.ndarray
 
 
+def pixel_directions(K: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """Camera-frame ray directions [..., 3] (z = 1) through pixels [..., 2] (x, y)."""
+    x = (pixels[..., 0] - K[0, 2]) / K[0, 0]
+    y = (pixels[..., 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
+
+
 def camera_directions(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Ray directions [H, W, 3] in camera coordinates through pixel centres, z = 1."""
     xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    dirs = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], -1)
+    dirs = pixel_directions(K, np.stack([xs, ys], axis=-1))
     # float32 halves the renderer's memory traffic; track ground truth stays float64.
     return dirs.astype(np.float32)
 
@@ -193,9 +200,7 @@ def sample_queries(scene: Scene, rng: np.random.Generator, num_tracks: int,
         n = len(slots)
         extra = 0 if dynamic_fraction is None else 6 * n
         pixels = rng.random((n + extra, 2)) * [scene.width - 1, scene.height - 1]
-        dirs = np.column_stack([(pixels[:, 0] - scene.K[0, 2]) / scene.K[0, 0],
-                                (pixels[:, 1] - scene.K[1, 2]) / scene.K[1, 1],
-                                np.ones(len(pixels))])
+        dirs = pixel_directions(scene.K, pixels)
         _, part, local = cast_rays(scene, float(t), dirs)
         keep = np.arange(n)
         if dynamic_fraction is not None:
