@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-__all__ = ["CacheOptions", "SampleOptions", "clip_arrays", "generate_cache", "list_cache",
-           "load_cached_clip", "make_sample", "main"]
+__all__ = ["CacheOptions", "SampleOptions", "clip_arrays", "geometry_arrays", "generate_cache",
+           "list_cache", "load_cached_clip", "make_sample", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,7 @@ class CacheOptions:
     image_size: tuple[int, int] = (256, 192)  # (W, H)
     num_tracks: int = 1024
     dynamic_query_fraction: float = 0.3
+    geometry: bool = False  # also store depth, mover masks, K and camera poses
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,14 @@ def clip_arrays(clip) -> dict[str, np.ndarray]:
     return dict(frames=clip.frames, tracks=clip.tracks.astype(np.float32),
                 visible=clip.visible.astype(bool), dynamic=clip.dynamic.astype(bool),
                 query_frame=clip.query_frame.astype(np.int64))
+
+
+def geometry_arrays(clip) -> dict[str, np.ndarray]:
+    """The ground-truth geometry of a ``synth.Clip`` for the depth and segmentation models:
+    depth [T,H,W] float16 z-depth (scene units), masks [T,H,W] bool (movers), K [3,3],
+    world_from_cam [T,4,4] float32 (camera-to-world, OpenCV axes)."""
+    return dict(depth=clip.depth.astype(np.float16), masks=clip.masks.astype(bool),
+                K=clip.K.astype(np.float32), world_from_cam=clip.world_from_cam.astype(np.float32))
 
 
 def _clip_path(cache_dir: Path, seed: int) -> Path:
@@ -89,7 +98,10 @@ def generate_cache(cache_dir: str | Path, seeds: list[int], options: CacheOption
                                    num_tracks=options.num_tracks,
                                    dynamic_query_fraction=options.dynamic_query_fraction)
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, seed=np.int64(seed), **clip_arrays(clip))
+        arrays = clip_arrays(clip)
+        if options.geometry:
+            arrays.update(geometry_arrays(clip))
+        np.savez(tmp, seed=np.int64(seed), **arrays)
         os.replace(tmp, path)
     return paths
 
@@ -165,13 +177,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--count", type=int, default=400)
     parser.add_argument("--eval", action="store_true", help="use evaluation seeds instead")
     parser.add_argument("--frames", type=int, default=CacheOptions.num_frames)
+    parser.add_argument("--geometry", action="store_true",
+                        help="also store depth, mover masks, K and poses (depth/segmentation)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.eval:
         seeds = synth.eval_seeds(args.start + args.count)[args.start:]
     else:
         seeds = [synth.train_seed(i) for i in range(args.start, args.start + args.count)]
-    options = CacheOptions(num_frames=args.frames)
+    options = CacheOptions(num_frames=args.frames, geometry=args.geometry)
     log.info("generating %d clips into %s with %s", len(seeds), args.out, asdict(options))
     generate_cache(args.out, seeds, options)
     return 0
