@@ -1,4 +1,4 @@
-"""Loading the tracker and running it through `models.windows.track_video` with torch."""
+"""Loading the tracker and running it through `runtime.windows.track_video` with torch."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from runtime.windows import TrackResult, track_video
+
 from .tracker import DatapTracker, TrackerConfig
-from .windows import TrackResult, track_video
 
 __all__ = ["DEFAULT_CHECKPOINT", "TorchBackend", "load_tracker", "save_tracker", "predict_tracks"]
 
@@ -42,7 +43,7 @@ def load_tracker(path: str | Path = DEFAULT_CHECKPOINT) -> DatapTracker:
 
 
 class TorchBackend:
-    """`models.windows.TrackerBackend` on a torch `DatapTracker` (CPU, no grad)."""
+    """`runtime.windows.TrackerBackend` on a torch `DatapTracker` (CPU, no grad)."""
 
     def __init__(self, model: DatapTracker, input_size: tuple[int, int] = (256, 192),
                  encode_batch: int = 8) -> None:

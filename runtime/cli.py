@@ -1,8 +1,11 @@
-"""`datap-run`: camera poses, intrinsics and a point cloud from one video.
+"""`datap-run`: camera poses, intrinsics and the point cloud of a dynamic scene from one video.
 
-The stages land one issue at a time; until the trained tracker ships, `--demo`
-runs what exists (the SfM stage, on the generator's ground-truth tracks) on the
-bundled synthetic clip and says plainly what is missing.
+    datap-run clip.mp4                 # writes clip_datap/ next to the video
+    datap-run frames/ --fps 24 -o out  # a folder of images
+    datap-run --demo                   # the bundled generated clip, compared to its truth
+
+Exit codes: 0 done; 2 unusable input (one line says why; nothing is written);
+3 written, but the camera does not move, so there is no 3D reconstruction.
 """
 
 from __future__ import annotations
@@ -22,97 +25,161 @@ log = logging.getLogger("datap")
 # The bundled default: a deterministic generated clip (evaluation split, a few movers),
 # so the demo needs no data files and carries no third-party licence.
 DEMO_SEED = 1_000_000_001
-DEMO_OPTIONS = dict(num_frames=48, image_size=(384, 288), num_tracks=1024,
+DEMO_OPTIONS = dict(num_frames=48, image_size=(384, 288), num_tracks=256,
                     difficulty="few_movers", trajectory="sideways")
 
-
-# What the pipeline cannot do yet; each issue that lands removes its line.
-NOT_YET = (
-    "trained DATAP tracker (issue 4)",
-    "motion segmentation and depth (issue 5)",
-    "ONNX runtime pipeline from a video to poses (issue 6)",
-    "dense point cloud fusion (issue 7)",
-)
+EXIT_USER_ERROR = 2
+EXIT_NO_MOTION = 3
 
 
 class UserError(Exception):
     """A problem with the user's input: reported as one line, exit code 2."""
 
 
-def _run_demo(out_dir: Path) -> int:
-    """Generate the demo clip and run the stages that exist on it, writing out_dir."""
-    import cv2
+def _parse_intrinsics(text: str) -> tuple[float, float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not (values[0] > 0 and values[1] > 0):
+        raise UserError(f"--intrinsics: expected fx,fy,cx,cy in pixels (fx, fy > 0), got {text!r}")
+    return values  # type: ignore[return-value]
 
-    import sfm
+
+def _print_summary(result, out: Path) -> None:
+    s = result.summary()
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in s["time_s"].items())
+    print(f"{s['frames']} frames, {s['registered']} registered ({result.status}); "
+          f"focal {s['focal_px']:.1f} px; tracks {s['tracks']} "
+          f"({s['tracks_static']} static, {s['tracks_dynamic']} dynamic); "
+          f"{s['points']} points ({s['points_dynamic']} dynamic)")
+    print(f"time: {times}")
+    if result.status != "ok":
+        print(f"note: {result.message}")
+    print(f"outputs in {out}")
+
+
+def _run_demo(args: argparse.Namespace, options) -> int:
+    """Generate the demo clip, run the whole pipeline on its frames, compare to the truth."""
     import synth
-    from sfm.cli import write_outputs
 
     from .outputs import atomic_output_dir
-    from .preview import preview_image
+    from .pipeline import Pipeline
 
+    out = args.output or Path(tempfile.mkdtemp(prefix="datap-demo-"))
     start = time.perf_counter()
     clip = synth.generate_clip(DEMO_SEED, **DEMO_OPTIONS)
     print(f"demo clip: {clip.num_frames} frames {clip.width}x{clip.height}, "
           f"{len(clip.meta['movers'])} moving objects ({time.perf_counter() - start:.1f} s)")
-    with atomic_output_dir(out_dir) as staging:
+    result = Pipeline(options).run(clip.frames, fps=clip.fps, progress=not args.quiet)
+    with atomic_output_dir(out) as staging:
+        result.save(staging / "result", video=args.video)
         synth.write_clip(clip, staging / "clip")
-        # Until the tracker and the segmentation head ship, the generator's own tracks and
-        # dynamic labels stand in for them, so what runs for real here is the SfM stage.
-        start = time.perf_counter()
-        options = sfm.PipelineOptions()
-        rec = sfm.reconstruct(clip.tracks, clip.visible, clip.image_size,
-                              static_weight=(~clip.dynamic).astype(float), options=options)
-        sfm_s = time.perf_counter() - start
-        write_outputs(rec, staging, clip.fps, options)
-        np.savez_compressed(staging / "tracks.npz", tracks=clip.tracks, visible=clip.visible,
-                            dynamic=clip.dynamic.astype(np.float32),
-                            query_frame=clip.query_frame)
-        mid = clip.num_frames // 2
-        shown = clip.visible[:, mid]
-        picture = preview_image(clip.frames[mid], clip.tracks[shown, mid],
-                                clip.dynamic[shown].astype(float), rec.world_from_cam,
-                                rec.points[rec.point_inlier])
-        cv2.imwrite(str(staging / "preview.png"), picture[:, :, ::-1])
-        true_focal = float(clip.K[0, 0])
-        summary = dict(frames=clip.num_frames, registered=int(rec.registered.sum()),
-                       status=rec.status, focal_px=rec.camera.fx, true_focal_px=true_focal,
-                       static_points=int(rec.point_inlier.sum()), sfm_s=sfm_s,
-                       tracks_source="generator ground truth (stand-in for the tracker)",
-                       not_yet=list(NOT_YET))
-        (staging / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"SfM on the clip's ground-truth tracks: {summary['registered']}/{clip.num_frames} "
-          f"frames registered, focal {rec.camera.fx:.1f} px (true {true_focal:.1f}), "
-          f"{summary['static_points']} static points, {sfm_s:.1f} s ({rec.status})")
-    print(f"outputs in {out_dir}: poses_tum.txt, cameras.json, points.npz, tracks.npz, "
-          "preview.png, summary.json, clip/ (the generated video and its ground truth)")
-    print("not there yet: " + "; ".join(NOT_YET))
+        truth = _compare_to_truth(result, clip)
+        (staging / "result" / "ground_truth_comparison.json").write_text(
+            json.dumps(truth, indent=2))
+    _print_summary(result, out / "result")
+    if "ate" in truth:
+        print(f"against the generator's truth: ATE {truth['ate']:.4f} m "
+              f"({100 * truth['ate'] / truth['trajectory_extent']:.2f} % of the path), "
+              f"focal {result.intrinsics[0]:.1f} px (true {truth['true_focal_px']:.1f} px)")
+    else:
+        print(f"(install evo for the ATE against the truth; focal {result.intrinsics[0]:.1f} px, "
+              f"true {truth['true_focal_px']:.1f} px)")
+    print(f"the generated clip and its ground truth: {out / 'clip'}")
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `datap-run`; returns the exit code."""
+def _compare_to_truth(result, clip) -> dict:
+    """ATE (Sim(3), evo) and focal error of a demo result against the generator's truth."""
+    truth: dict = dict(true_focal_px=float(clip.K[0, 0]), focal_px=result.intrinsics[0])
+    try:  # evo is a test dependency, not a runtime one
+        from metrics import pose_metrics, trajectory_extent
+    except ImportError:
+        return truth
+    t = np.arange(clip.num_frames) / clip.fps
+    reg = result.registered
+    if reg.sum() >= 3:
+        m = pose_metrics(t, clip.world_from_cam, t[reg], result.world_from_cam[reg])
+        truth.update(m.to_dict(), trajectory_extent=trajectory_extent(clip.world_from_cam))
+    return truth
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `datap-run`."""
     parser = argparse.ArgumentParser(prog="datap-run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("input", nargs="?", help="video file or folder of images")
     parser.add_argument("--demo", action="store_true", help="run on the bundled demo clip")
-    parser.add_argument("-o", "--output", type=Path, default=None, help="output directory")
+    parser.add_argument("-o", "--output", type=Path, default=None,
+                        help="output folder (default: <input>_datap next to the input)")
+    parser.add_argument("--fps", type=float, default=None,
+                        help="frame rate of an image folder (default 30) or to override a video's")
+    parser.add_argument("--intrinsics", default=None, help="known fx,fy,cx,cy in input pixels")
+    parser.add_argument("--max-frames", type=int, default=None, help="use at most this many")
+    parser.add_argument("--stride", type=int, default=1, help="use every n-th frame")
+    parser.add_argument("--resize", type=int, default=None,
+                        help="shrink frames to this long side when reading (results stay in "
+                             "input pixels)")
+    parser.add_argument("--depth-model", default=None,
+                        help="your own ONNX monocular depth model (MiDaS/DPT/Depth-Anything "
+                             "style) instead of the built-in one; 'none' for no depth")
+    parser.add_argument("--segmentation", default="learned",
+                        choices=("learned", "epipolar", "tracker"),
+                        help="how moving tracks are found (default: learned head)")
+    parser.add_argument("--tracker", default="datap", choices=("datap", "lk"),
+                        help="the DATAP network (default) or classical pyramidal LK")
+    parser.add_argument("--tracks", type=int, default=768, help="tracks alive at a time")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
+    parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every stage")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `datap-run`; returns the exit code."""
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(message)s")
+    from .depth import DepthModelError
+    from .pipeline import Pipeline, PipelineOptions
+    from .sessions import ModelsMissingError
+    from .video import InputError
+
     try:
+        if args.threads is not None and args.threads < 1:
+            raise UserError(f"--threads must be at least 1, got {args.threads}")
+        if args.tracks < 16:
+            raise UserError(f"--tracks must be at least 16, got {args.tracks}")
+        if args.resize is not None and args.resize < 64:
+            raise UserError(f"--resize must be at least 64 pixels, got {args.resize}")
+        depth = args.depth_model or "builtin"
+        depth_file = depth.partition(":")[2] if ":" in depth and not Path(depth).exists() else depth
+        if depth not in ("builtin", "none") and not Path(depth_file).is_file():
+            raise UserError(f"--depth-model {depth_file}: no such file")
+        options = PipelineOptions(
+            num_tracks=args.tracks, tracker=args.tracker, threads=args.threads, depth=depth,
+            segmentation=args.segmentation,
+            intrinsics=_parse_intrinsics(args.intrinsics) if args.intrinsics else None,
+            resize_long_side=args.resize)
         if args.demo:
-            out = args.output or Path(tempfile.mkdtemp(prefix="datap-demo-"))
-            return _run_demo(out)
+            return _run_demo(args, options)
         if args.input is None:
             raise UserError("give a video file or image folder, or --demo")
-        if not Path(args.input).exists():
-            raise UserError(f"{args.input}: no such file or folder")
-        raise UserError("running on your own video needs the trained tracker, which this "
-                        "version does not ship yet; try `datap-run --demo`")
-    except UserError as err:
+        source = Path(args.input)
+        out = args.output or source.parent / f"{source.stem or source.name}_datap"
+        result = Pipeline(options).run(source, fps=args.fps, stride=args.stride,
+                                       max_frames=args.max_frames, progress=not args.quiet)
+        result.save(out, video=args.video)
+        _print_summary(result, out)
+        return EXIT_NO_MOTION if result.status == "static_camera" else 0
+    except (UserError, InputError, ModelsMissingError, DepthModelError) as err:
         print(f"datap-run: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("datap-run: interrupted; nothing was written", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ def _to_rgb(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def _output_size(input_size: tuple[int, int], resize_long_side: int | None) -> tuple[int, int]:
+def fit_long_side(input_size: tuple[int, int], resize_long_side: int | None) -> tuple[int, int]:
     width, height = input_size
     if resize_long_side is None or max(width, height) <= resize_long_side:
         return width, height
@@ -173,6 +173,6 @@ def open_frames(source: str | Path, *, fps: float | None = None, stride: int = 1
         raise InputError(f"{path}: {len(indices)} frame(s) after --stride/--max-frames; "
                          f"at least {min_frames} are needed")
     info = VideoInfo(num_frames=len(indices), input_size=input_size,
-                     output_size=_output_size(input_size, resize_long_side),
+                     output_size=fit_long_side(input_size, resize_long_side),
                      fps=float(rate) / stride, source=str(path))
     return FrameSource(path, images, indices, info)

@@ -1,0 +1,360 @@
+"""`Pipeline`: from frames to poses, intrinsics, labelled tracks and the scene's points.
+
+    >>> from runtime import Pipeline, PipelineOptions
+    >>> result = Pipeline(PipelineOptions(threads=2)).run("clip.mp4")
+    >>> result.world_from_cam, result.intrinsics, result.is_dynamic, result.points
+    >>> result.save("clip_datap/")
+
+Stages, each timed: (1) track: frames are streamed, each resized once to the tracker's
+input size, encoded once, tracked window by window through onnxruntime
+(`runtime.streaming`), and passed to the depth model; (2) segment: which tracks move
+(the learned head on tracks + depth, fused with the tracker's own prediction, or the
+classical epipolar test); (3) sfm: global SfM on the static tracks (`sfm.reconstruct`);
+(4) fuse: depth aligned to the reconstruction and fused into one cloud. No global state:
+each Pipeline holds its own onnxruntime sessions and thread count. Never imports torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+import sfm
+
+from .fusion import FusionOptions
+from .lk_backend import LkTracker
+from .queries import QueryGrid
+from .results import Result
+from .scene_fusion import align_frame_depths, dynamic_masks, fuse_scene
+from .sessions import ModelsMissingError, OnnxTracker
+from .streaming import StreamOptions, track_stream
+from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
+from .windows import image_to_model
+
+__all__ = ["Pipeline", "PipelineOptions", "SEGMENTATION_MODES", "TRACKERS", "InputError"]
+
+log = logging.getLogger(__name__)
+
+SEGMENTATION_MODES = ("learned", "epipolar", "tracker")
+TRACKERS = ("datap", "lk")
+LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long side
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """Settings of one run; every field has a working default.
+
+    num_tracks: about this many tracks alive at a time. tracker: "datap" (the network,
+    through onnxruntime) or "lk" (OpenCV pyramidal LK, the classical baseline). threads:
+    onnxruntime intra-op threads (None: all cores). depth: "builtin", "none", or the path
+    of a user ONNX depth model. consistent_depth: align each frame's depth to its
+    neighbours through the static tracks before use. segmentation: one of
+    SEGMENTATION_MODES. intrinsics: known (fx, fy, cx, cy) in input pixels, else the focal
+    length is estimated. model_dir: the exported models (default: the ones shipped in the
+    package). fuse: build the cloud. resize_long_side: frames are shrunk to this long side
+    as they are read (less memory and decoding work on big videos); results are still
+    reported in input pixels.
+    """
+
+    num_tracks: int = 768
+    tracker: str = "datap"
+    threads: int | None = None
+    depth: str = "builtin"
+    consistent_depth: bool = True
+    segmentation: str = "learned"
+    dynamic_threshold: float = 0.5
+    intrinsics: tuple[float, float, float, float] | None = None
+    model_dir: str | None = None
+    fuse: bool = True
+    resample: bool = True
+    resize_long_side: int | None = None  # shrink frames when reading; results in input px
+    fusion: FusionOptions = FusionOptions()
+
+    def __post_init__(self) -> None:
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        if self.segmentation not in SEGMENTATION_MODES:
+            raise ValueError(f"segmentation must be one of {SEGMENTATION_MODES}, "
+                             f"got {self.segmentation!r}")
+        if not 0 < self.dynamic_threshold < 1:
+            raise ValueError(f"dynamic_threshold must be in (0, 1), got {self.dynamic_threshold}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be at least 1, got {self.threads}")
+        if self.intrinsics is not None and (len(self.intrinsics) != 4
+                                            or not all(v > 0 for v in self.intrinsics[:2])):
+            raise ValueError(f"intrinsics must be (fx, fy, cx, cy) with fx, fy > 0, "
+                             f"got {self.intrinsics}")
+
+
+def _as_frame_source(source, fps: float | None, stride: int, max_frames: int | None,
+                     resize_long_side: int | None):
+    """(iterable of [h, w, 3] uint8 RGB frames, frame count, fps, input size (W, H), size
+    the frames are delivered at (w, h), name)."""
+    if isinstance(source, (str, Path)):
+        frames = open_frames(source, fps=fps, stride=stride, max_frames=max_frames,
+                             resize_long_side=resize_long_side)
+        info = frames.info
+        return frames, len(frames), info.fps, info.input_size, info.output_size, str(source)
+    arrays = list(source) if not isinstance(source, np.ndarray) else source
+    if isinstance(arrays, np.ndarray) and arrays.ndim in (3, 4):
+        arrays = list(arrays)
+    if not isinstance(arrays, Sequence) or not len(arrays):
+        raise InputError("frames: give a path, a [T, H, W(, 3)] array or a list of images")
+    arrays = arrays[::stride][:max_frames]
+    shapes = {a.shape[:2] for a in arrays}
+    if len(shapes) > 1:
+        raise InputError(f"frames have different sizes: {sorted(shapes)[:3]}")
+    if len(arrays) < MIN_FRAMES:
+        raise InputError(f"{len(arrays)} frame(s); at least {MIN_FRAMES} are needed")
+    h, w = arrays[0].shape[:2]
+    if min(h, w) < 16:
+        raise InputError(f"frames are {w}x{h} pixels; at least 16x16 are needed")
+    read_size = fit_long_side((w, h), resize_long_side)
+
+    def rgb(a: np.ndarray) -> np.ndarray:
+        a = np.asarray(a)
+        if a.dtype != np.uint8:
+            a = (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
+        a = np.repeat(a[..., None], 3, -1) if a.ndim == 2 else a[..., :3]
+        if (w, h) != read_size:
+            a = cv2.resize(a, read_size, interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(a)
+
+    return (rgb(a) for a in arrays), len(arrays), float(fps or 30.0), (w, h), read_size, "frames"
+
+
+def _scale_intrinsics(intrinsics: tuple[float, float, float, float], from_size: tuple[int, int],
+                      to_size: tuple[int, int]) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a camera in from_size pixels, for the image resized to to_size
+    (OpenCV pixel centres)."""
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    fx, fy, cx, cy = intrinsics
+    return fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
+
+
+def _scale_camera(intrinsics: tuple[float, float, float, float], from_size: tuple[int, int],
+                  to_size: tuple[int, int]) -> np.ndarray:
+    """[3, 3] K of `_scale_intrinsics`."""
+    fx, fy, cx, cy = _scale_intrinsics(intrinsics, from_size, to_size)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def _scale_xy(xy: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
+    """Pixel coordinates [..., 2] between two sizes of one image (OpenCV pixel centres)."""
+    return image_to_model(xy, from_size, to_size)
+
+
+class Pipeline:
+    """The whole job on one clip; see the module docstring. Sessions are created on first
+    use and reused by later runs of the same Pipeline.
+
+    tracker / depth / segmenter: bring your own component instead of the shipped ONNX one
+    (a `runtime.windows.TrackerBackend`, a `runtime.depth.DepthProvider`, an object with
+    the `OnnxSegmenter.predict` signature).
+    """
+
+    def __init__(self, options: PipelineOptions | None = None, *, tracker=None, depth=None,
+                 segmenter=None) -> None:
+        self.options = options or PipelineOptions()
+        self._tracker = tracker
+        self._depth = depth
+        self._segmenter = segmenter
+
+    # --- models, created lazily so that a Pipeline is cheap to make -------------------
+    def tracker(self, read_size: tuple[int, int] = (640, 480)):
+        """The tracker of this pipeline (the classical one is made for the frame size)."""
+        if self._tracker is not None:
+            return self._tracker
+        if self.options.tracker == "lk":
+            return LkTracker(fit_long_side(read_size, LK_LONG_SIDE))
+        self._tracker = OnnxTracker(self.options.model_dir, threads=self.options.threads)
+        return self._tracker
+
+    def depth_provider(self):
+        """The depth model of this pipeline (see `runtime.depth`)."""
+        if self._depth is None:
+            from .depth import BuiltinDepth, make_depth_provider
+
+            if self.options.depth == "builtin":
+                self._depth = BuiltinDepth(self.options.model_dir, threads=self.options.threads)
+            else:
+                self._depth = make_depth_provider(self.options.depth, threads=self.options.threads)
+        return self._depth
+
+    def segmenter(self):
+        """The learned motion-segmentation head of this pipeline, or None if not shipped."""
+        if self._segmenter is None:
+            from .segmentation import OnnxSegmenter
+
+            self._segmenter = OnnxSegmenter(self.options.model_dir, threads=self.options.threads)
+        return self._segmenter
+
+    # --- the run ------------------------------------------------------------------------
+    def run(self, source, *, fps: float | None = None, stride: int = 1,
+            max_frames: int | None = None, progress: bool = True) -> Result:
+        """Reconstruct one clip: source is a video path, an image folder, a [T, H, W(, 3)]
+        array or a list of [H, W(, 3)] images (uint8, or float in [0, 1]). Raises
+        InputError for unusable input (one line, for people)."""
+        opts = self.options
+        timings: dict[str, float] = {}
+        info: dict = {}
+        frames, T, fps, input_size, read_size, name = _as_frame_source(
+            source, fps, stride, max_frames, opts.resize_long_side)
+        tracker = self.tracker(read_size)
+        work_size = tuple(tracker.input_size)
+        depth = self.depth_provider()
+        work_frames: list[np.ndarray] = []
+        depths: list[np.ndarray] = []
+        preview: list[np.ndarray] = []
+        bar = tqdm(total=T, desc="track", unit="frame", disable=not progress, leave=False)
+
+        def on_frame(t: int, frame: np.ndarray, small: np.ndarray) -> None:
+            work_frames.append(small)
+            d = depth.predict(frame)
+            if d is not None:
+                depths.append(cv2.resize(d.astype(np.float32), work_size,
+                                         interpolation=cv2.INTER_AREA).astype(np.float16))
+            if t == T // 2:
+                preview.append(frame.copy())
+            bar.update(1)
+
+        start = time.perf_counter()
+        try:
+            stream = track_stream(frames, T, tracker, on_frame=on_frame,
+                                  options=StreamOptions(num_tracks=opts.num_tracks,
+                                                        resample=opts.resample))
+        finally:
+            bar.close()
+        timings["track"] = time.perf_counter() - start
+        if stream.tracks.shape[0] < 8:
+            raise InputError(f"{name}: almost nothing to track ({stream.tracks.shape[0]} points "
+                             "found): the frames look untextured or blank")
+        work = np.stack(work_frames)  # [T, h, w, 3]
+        depth_maps = np.stack(depths).astype(np.float32) if depths else None
+        tracks_work = _scale_xy(stream.tracks, read_size, work_size)  # [N, T, 2]
+
+        start = time.perf_counter()
+        dyn_prob, seg_mode = self._segment(stream, tracks_work, depth_maps, read_size,
+                                           work_size, info)
+        timings["segment"] = time.perf_counter() - start
+        is_dynamic = dyn_prob >= opts.dynamic_threshold
+
+        start = time.perf_counter()
+        rec = self._sfm(stream, is_dynamic, dyn_prob, read_size, input_size, progress)
+        timings["sfm"] = time.perf_counter() - start
+
+        camera = rec.camera
+        intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
+        start = time.perf_counter()
+        points = np.zeros((0, 3))
+        colors = np.zeros((0, 3))
+        frame_index = np.zeros(0, np.int32)
+        aligned = None
+        work_K = _scale_camera(intrinsics, read_size, work_size)
+        if opts.fuse and depth_maps is not None and rec.status == "ok":
+            points, colors, frame_index, aligned = self._fuse(
+                work, depth_maps, tracks_work, stream, is_dynamic, rec, work_K, work_size, info)
+        elif rec.status == "ok":  # no depth: the cloud is the triangulated static tracks
+            ok = rec.point_inlier
+            points = rec.points[ok]
+            colors = np.full((len(points), 3), 0.6)
+            frame_index = np.full(len(points), -1, np.int32)
+        timings["fuse"] = time.perf_counter() - start
+        # Back to input pixels (the frames may have been shrunk when read).
+        intrinsics = _scale_intrinsics(intrinsics, read_size, input_size)
+        tracks = _scale_xy(stream.tracks, read_size, input_size)
+        info.update(source=name, segmentation=seg_mode, depth=getattr(depth, "name", "none"),
+                    focal_source=rec.focal_source, sfm_timings_s=rec.timings_s,
+                    work_size=list(work_size))
+        return Result(image_size=tuple(input_size), fps=fps, world_from_cam=rec.world_from_cam,
+                      registered=rec.registered, intrinsics=intrinsics, status=rec.status,
+                      message=rec.message, tracks=tracks, visible=stream.visible,
+                      dynamic=dyn_prob.astype(np.float32), is_dynamic=is_dynamic,
+                      query_frame=stream.query_frame, points=points, colors=colors,
+                      frame_index=frame_index, sfm_points=rec.points, timings_s=timings,
+                      info=info, preview_frame=preview[0] if preview else None,
+                      work_frames=work, work_K=work_K, depth_maps=depth_maps,
+                      aligned_depth=aligned)
+
+    def _segment(self, stream, tracks_work: np.ndarray, depth_maps: np.ndarray | None,
+                 input_size: tuple[int, int], work_size: tuple[int, int],
+                 info: dict) -> tuple[np.ndarray, str]:
+        """[N] dynamic probability of each track, and the mode that produced it."""
+        mode = self.options.segmentation
+        if mode == "tracker":
+            return stream.dynamic, mode
+        if mode == "learned":
+            try:
+                segmenter = self.segmenter()
+            except ModelsMissingError as err:
+                log.warning("no learned segmentation head (%s); using the epipolar test", err)
+                info["segmentation_fallback"] = str(err)
+                mode = "epipolar"
+        if mode == "epipolar":
+            from .motion_classical import classify_epipolar
+
+            moving = classify_epipolar(stream.tracks, stream.visible, input_size)
+            return moving.astype(np.float64), mode
+        depth_at = None
+        if depth_maps is not None:
+            from .seg_features import sample_depth
+
+            if self.options.consistent_depth:
+                from .depth_consistency import consistent_video_depth
+
+                depth_maps[:] = consistent_video_depth(depth_maps, tracks_work, stream.visible,
+                                                       1.0 - stream.dynamic)
+            depth_at = sample_depth(depth_maps, tracks_work)
+        prob = segmenter.predict(tracks_work, stream.visible, depth_at, work_size,
+                                 stream.dynamic)
+        return np.asarray(prob, np.float64), mode
+
+    def _sfm(self, stream, is_dynamic: np.ndarray, dyn_prob: np.ndarray,
+             read_size: tuple[int, int], input_size: tuple[int, int],
+             progress: bool) -> sfm.Reconstruction:
+        """Global SfM on the tracks labelled static, in the pixels frames were read at."""
+        intrinsics = self.options.intrinsics
+        if intrinsics is not None:
+            intrinsics = _scale_intrinsics(intrinsics, input_size, read_size)
+        weight = np.where(is_dynamic, 0.0, 1.0 - dyn_prob)
+        if (weight > 0).sum() < 8:
+            raise InputError("almost every track moves with the scene: nothing static to "
+                             "reconstruct the camera from")
+        bar = tqdm(total=100, desc="sfm", disable=not progress, leave=False, unit="%")
+
+        def report(stage: str, fraction: float) -> bool:
+            bar.set_postfix_str(stage)
+            bar.n = int(100 * fraction)
+            bar.refresh()
+            return True
+
+        try:
+            return sfm.reconstruct(stream.tracks, stream.visible, read_size,
+                                   static_weight=weight, intrinsics=intrinsics,
+                                   progress=report)
+        except sfm.SfmInputError as err:
+            raise InputError(f"cannot reconstruct this clip: {err}") from err
+        except sfm.SfmError as err:
+            raise InputError(f"no camera motion could be recovered: {err}") from err
+        finally:
+            bar.close()
+
+    def _fuse(self, work: np.ndarray, depth_maps: np.ndarray, tracks_work: np.ndarray, stream,
+              is_dynamic: np.ndarray, rec: sfm.Reconstruction, K: np.ndarray,
+              work_size: tuple[int, int], info: dict):
+        """Aligned depth fused into (points [M, 3], colours [M, 3], frame index [M]), and
+        the aligned depth [T, h, w]."""
+        aligned, fit = align_frame_depths(depth_maps, tracks_work, stream.visible, rec.points,
+                                          rec.point_inlier & ~is_dynamic, rec.cam_from_world)
+        info["depth_aligned_frames"] = int(np.isfinite(fit[:, 0]).sum())
+        radius = 2.0 * QueryGrid.for_tracks(work_size, self.options.num_tracks).cell_px
+        masks = dynamic_masks(tracks_work, stream.visible, is_dynamic, work_size, radius)
+        cloud = fuse_scene(work, aligned, masks, K, rec.world_from_cam, self.options.fusion)
+        return (*cloud.combined(), aligned)
