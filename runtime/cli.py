@@ -4,8 +4,9 @@
     datap-run frames/ --fps 24 -o out  # a folder of images
     datap-run --demo                   # the bundled generated clip, compared to its truth
 
-Exit codes: 0 done; 2 unusable input (one line says why; nothing is written);
-3 written, but the camera does not move, so there is no 3D reconstruction.
+Exit codes: 0 done; 1 internal error (a bug: please report it); 2 unusable input (one
+line says why; nothing is written); 3 written, but the camera does not move, so there is
+no 3D reconstruction.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ DEMO_SEED = 1_000_000_001
 DEMO_OPTIONS = dict(num_frames=48, image_size=(384, 288), num_tracks=256,
                     difficulty="few_movers", trajectory="sideways")
 
+EXIT_INTERNAL_ERROR = 1
 EXIT_USER_ERROR = 2
 EXIT_NO_MOTION = 3
 
@@ -63,7 +65,6 @@ def _run_demo(args: argparse.Namespace, options) -> int:
     """Generate the demo clip, run the whole pipeline on its frames, compare to the truth."""
     import synth
 
-    from .outputs import atomic_output_dir
     from .pipeline import Pipeline
 
     out = args.output or Path(tempfile.mkdtemp(prefix="datap-demo-"))
@@ -72,13 +73,11 @@ def _run_demo(args: argparse.Namespace, options) -> int:
     print(f"demo clip: {clip.num_frames} frames {clip.width}x{clip.height}, "
           f"{len(clip.meta['movers'])} moving objects ({time.perf_counter() - start:.1f} s)")
     result = Pipeline(options).run(clip.frames, fps=clip.fps, progress=not args.quiet)
-    with atomic_output_dir(out) as staging:
-        result.save(staging / "result", video=args.video)
-        synth.write_clip(clip, staging / "clip")
-        truth = _compare_to_truth(result, clip)
-        (staging / "result" / "ground_truth_comparison.json").write_text(
-            json.dumps(truth, indent=2))
-    _print_summary(result, out / "result")
+    result.save(out, video=args.video, save_depth=args.save_depth)
+    synth.write_clip(clip, out / "clip")
+    truth = _compare_to_truth(result, clip)
+    (out / "ground_truth_comparison.json").write_text(json.dumps(truth, indent=2))
+    _print_summary(result, out)
     if "ate" in truth:
         print(f"against the generator's truth: ATE {truth['ate']:.4f} m "
               f"({100 * truth['ate'] / truth['trajectory_extent']:.2f} % of the path), "
@@ -87,7 +86,7 @@ def _run_demo(args: argparse.Namespace, options) -> int:
         print(f"(install evo for the ATE against the truth; focal {result.intrinsics[0]:.1f} px, "
               f"true {truth['true_focal_px']:.1f} px)")
     print(f"the generated clip and its ground truth: {out / 'clip'}")
-    return 0
+    return EXIT_NO_MOTION if result.status == "static_camera" else 0
 
 
 def _compare_to_truth(result, clip) -> dict:
@@ -132,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tracks", type=int, default=768, help="tracks alive at a time")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
+    parser.add_argument("--save-depth", action="store_true",
+                        help="also write the aligned depth maps and what `python -m "
+                             "runtime.fuse` needs to fuse again with other settings")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every stage")
     return parser
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.output or source.parent / f"{source.stem or source.name}_datap"
         result = Pipeline(options).run(source, fps=args.fps, stride=args.stride,
                                        max_frames=args.max_frames, progress=not args.quiet)
-        result.save(out, video=args.video)
+        result.save(out, video=args.video, save_depth=args.save_depth)
         _print_summary(result, out)
         return EXIT_NO_MOTION if result.status == "static_camera" else 0
     except (UserError, InputError, ModelsMissingError, DepthModelError) as err:
@@ -180,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("datap-run: interrupted; nothing was written", file=sys.stderr)
         return 130
+    except Exception as err:  # a bug, not the user's fault: say so, keep the details
+        if args.verbose:
+            raise
+        print(f"datap-run: internal error ({type(err).__name__}: {err}); nothing was written. "
+              "Run again with -v for the details and please report it.", file=sys.stderr)
+        return EXIT_INTERNAL_ERROR
 
 
 if __name__ == "__main__":

@@ -1,0 +1,84 @@
+"""runtime.Pipeline end to end with the classical tracker (no model files needed), and its
+input checks. The shipped-model path is covered by test_torch_free_install.py."""
+
+import json
+
+import numpy as np
+import pytest
+
+import synth
+from runtime.depth import NoDepth
+from runtime.pipeline import InputError, Pipeline, PipelineOptions
+
+
+@pytest.fixture(scope="module")
+def easy_clip():
+    return synth.generate_clip(synth.eval_seeds(1)[0], num_frames=32, image_size=(320, 240),
+                               num_tracks=16, difficulty="static", trajectory="sideways",
+                               photometric=False)
+
+
+def _lk_pipeline(**changes) -> Pipeline:
+    options = PipelineOptions(tracker="lk", segmentation="epipolar", num_tracks=400, **changes)
+    return Pipeline(options, depth=NoDepth())
+
+
+@pytest.fixture(scope="module")
+def easy_result(easy_clip):
+    return _lk_pipeline().run(easy_clip.frames, fps=easy_clip.fps, progress=False)
+
+
+def test_reconstructs_a_static_scene(easy_clip, easy_result):
+    res = easy_result
+    assert res.status == "ok" and res.registered.mean() >= 0.9
+    T = easy_clip.num_frames
+    assert res.world_from_cam.shape == (T, 4, 4) and res.tracks.shape[1:] == (T, 2)
+    assert res.tracks.shape[0] >= 200 and not res.is_dynamic.mean() > 0.2
+    fx = res.intrinsics[0]
+    assert abs(fx / easy_clip.K[0, 0] - 1) < 0.3  # self-calibrated from classical tracks
+    # camera centres follow the true path up to a similarity: compare directions of travel
+    c = res.world_from_cam[res.registered, :3, 3]
+    g = easy_clip.world_from_cam[res.registered, :3, 3]
+    d_est, d_gt = c[-1] - c[0], g[-1] - g[0]
+    d_gt_cam = easy_clip.world_from_cam[0, :3, :3].T @ d_gt  # in the first camera's axes
+    d_est_cam = res.world_from_cam[res.registered][0, :3, :3].T @ d_est
+    cos = d_est_cam @ d_gt_cam / np.linalg.norm(d_est_cam) / np.linalg.norm(d_gt_cam)
+    assert cos > 0.95
+
+
+def test_save_writes_every_output(easy_result, tmp_path):
+    out = easy_result.save(tmp_path / "out", video=True)
+    for name in ("poses_tum.txt", "cameras.json", "tracks.npz", "points.ply", "static.ply",
+                 "dynamic.ply", "summary.json", "preview.png", "tracks.mp4"):
+        assert (out / name).is_file(), name
+    cams = json.loads((out / "cameras.json").read_text())
+    assert cams["width"] == 320 and len(cams["registered"]) == 32
+    lines = (out / "poses_tum.txt").read_text().splitlines()
+    assert len(lines) == int(easy_result.registered.sum())
+    with np.load(out / "tracks.npz") as t:
+        assert t["tracks"].shape == easy_result.tracks.shape
+        assert set(t.files) >= {"tracks", "visible", "dynamic", "query_frame"}
+
+
+def test_resize_reports_input_pixels(easy_clip, easy_result):
+    small = _lk_pipeline(resize_long_side=200).run(easy_clip.frames[:12], progress=False,
+                                                   fps=easy_clip.fps)
+    assert small.image_size == (320, 240)
+    xy = small.tracks[small.visible]
+    assert xy[:, 0].max() > 200  # in 320-wide input pixels, not the 200-wide read size
+
+
+def test_bad_inputs_are_input_errors(easy_clip):
+    pipe = _lk_pipeline()
+    with pytest.raises(InputError, match="at least 3"):
+        pipe.run(easy_clip.frames[:2], progress=False)
+    with pytest.raises(InputError, match="different sizes"):
+        pipe.run([easy_clip.frames[0], easy_clip.frames[1][:100], easy_clip.frames[2]],
+                 progress=False)
+    blank = np.full((8, 120, 160, 3), 90, np.uint8)
+    with pytest.raises(InputError, match="untextured"):
+        pipe.run(blank, progress=False)
+    with pytest.raises(ValueError, match="segmentation"):
+        PipelineOptions(segmentation="magic")
+    with pytest.raises(ValueError, match="tracker"):
+        PipelineOptions(tracker="sift")
