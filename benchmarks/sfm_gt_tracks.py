@@ -155,9 +155,9 @@ def run_accuracy(clips: list, seed: int) -> list[dict]:
         xy, labels, _ = corrupt_tracks(
             clip.tracks, clip.visible, clip.dynamic, clip.image_size, seed=seed + k
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rec = reconstruct(xy, clip.visible, clip.image_size, static_weight=1.0 - labels)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         ext = extent(clip.world_from_cam)
         depth = float(
             np.median(
@@ -175,7 +175,11 @@ def run_accuracy(clips: list, seed: int) -> list[dict]:
             "extent": ext,
             "focal_err_pct": 100 * (rec.camera.fx / clip.K[0, 0] - 1),
             "time_s": wall,
+            "cpu_s": cpu,
             "timings_s": rec.timings_s,
+            "focal_px": rec.camera.fx,
+            "principal_point_err_px": [rec.camera.cx - clip.K[0, 2], rec.camera.cy - clip.K[1, 2]],
+            "num_rejected_tracks": rec.stats.get("num_rejected_tracks"),
         }
         row["extent_over_depth"] = ext / depth
         row["all_registered"] = bool(rec.registered.all())
@@ -412,7 +416,8 @@ def print_tables(result: dict) -> None:
     if "full_sfm_300x5000" in result:
         r = result["full_sfm_300x5000"]
         print(
-            f"\n## Whole SfM, 300 frames x 5000 tracks: {r['time_s']:.1f} s wall "
+            f"\n## Whole SfM, 300 frames x 5000 tracks: {r['time_s']:.1f} s wall, "
+            f"{r.get('cpu_s', float('nan')):.1f} s CPU "
             f"({r['status']}, {r['registered']}/300 registered, "
             f"ATE {_fmt(r.get('ate_pct_extent'))}% of extent)"
         )
@@ -502,10 +507,12 @@ def main(argv: list[str] | None = None) -> int:
         xy, labels, _ = corrupt_tracks(
             clip.tracks, clip.visible, clip.dynamic, clip.image_size, seed=args.seed
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rec = reconstruct(xy, clip.visible, clip.image_size, static_weight=1.0 - labels)
         row = {
             "time_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0,
+            "load_average": os.getloadavg(),
             "status": rec.status,
             "registered": int(rec.registered.sum()),
             "timings_s": rec.timings_s,

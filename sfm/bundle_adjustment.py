@@ -17,9 +17,15 @@ residuals r_o = phi(s_o) e_o, phi = sqrt(rho(s) / s), s = |e|^2 / c^2, whose squ
 to exactly that cost, with loss='linear'; their Jacobian is (phi I + q'(s) / (phi c^2)
 e e^T) de/dx with q = rho(s) / s. So `result.cost` is Ceres' cost of the same problem.
 
-Conditioning: least_squares runs in variables y with x = x_ref + P y, P block diagonal
-with (J_b^T J_b)^(-1/2) per camera (6x6) and per point (3x3) at x_ref (block-Jacobi
-preconditioning of LSMR by a constant change of variables), plus x_scale='jac'.
+Conditioning: least_squares runs in variables y with x = x_ref + P y for a constant P built
+at x_ref. `preconditioner='schur'` (default): P eliminates the points (a camera step moves
+each point by its optimal response) and whitens the reduced camera system with its dense
+Cholesky factor, so J P is orthonormal at x_ref and LSMR needs a few iterations per step
+(sfm.schur; the Jacobian goes to least_squares as a LinearOperator). Because the robust
+weights change in the first iterations, least_squares runs in segments of evaluations, each
+from a P rebuilt at the current point (`schur_refresh_evaluations`, doubling).
+`preconditioner='block_jacobi'`: P block diagonal with (J_b^T J_b)^(-1/2) per camera (6x6)
+and per point (3x3), plus x_scale='jac'.
 After each solve, observations above `max_reproj_error_px` are dropped and it solves again.
 
 Jacobian blocks (x_c = R X + t camera point):
@@ -34,21 +40,25 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+import scipy.linalg
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
 from sfm.geometry import skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
+from sfm.schur import SchurPreconditioner
 
-__all__ = ["LOSSES", "BundleAdjustmentOptions", "BundleAdjustmentResult", "BAProblem",
-           "bundle_adjust", "robust_cost", "loss_ratio", "block_jacobi"]
+__all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
+           "BAProblem", "bundle_adjust", "robust_cost", "loss_ratio", "block_jacobi",
+           "principal_point_std_px"]
 
 logger = logging.getLogger(__name__)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+PRECONDITIONERS = ("auto", "schur", "block_jacobi")
 
 
 @dataclass
@@ -66,6 +76,9 @@ class BundleAdjustmentOptions:
     #: fraction of max(width, height); its residuals are loss_scale_px * (c - c0) / sigma
     #: (0: no prior)
     principal_point_prior: float = 0.02
+    #: per-axis override of principal_point_prior, (sigma_x, sigma_y) as fractions (a tiny
+    #: sigma holds that axis at its start: see PipelineOptions.max_principal_point_std_px)
+    principal_point_prior_xy: tuple[float, float] | None = None
     #: hold every translation fixed (pure rotation: points act as directions)
     fix_translations: bool = False
     #: residual evaluations per round (least_squares max_nfev)
@@ -75,6 +88,20 @@ class BundleAdjustmentOptions:
     gradient_tolerance: float = 1e-8
     #: 'lsmr' (iterative, sparse) is the only trust-region solver scipy offers for sparse J
     tr_solver: str = "lsmr"
+    #: change of variables that conditions J for LSMR: 'schur' (points eliminated, dense
+    #: reduced camera system; see sfm.schur), 'block_jacobi' (per camera and point block) or
+    #: 'auto': 'schur' up to `max_schur_frames` free frames, else 'block_jacobi' (measured
+    #: on one loaded core: schur 2.8x faster at 116 frames x 88k observations, 2x slower at
+    #: 300 frames x 1k tracks, where the dense 6F x 6F system dominates).
+    #: 'schur' needs tr_solver='lsmr'
+    preconditioner: str = "auto"
+    max_schur_frames: int = 150
+    #: residual evaluations before the Schur preconditioner is first rebuilt (then doubling)
+    schur_refresh_evaluations: int = 4
+    schur_max_segment_evaluations: int = 1000
+    #: eigenvalue floor of the points' 3x3 blocks, relative to their largest: poorly
+    #: triangulated points would otherwise make the change of variables stale after a step
+    schur_point_floor: float = 1e-6
     #: LSMR iterations per trust-region step, and its atol = btol
     lsmr_max_iterations: int = 100
     lsmr_tolerance: float = 1e-10
@@ -182,7 +209,7 @@ class BAProblem:
                  tracks: np.ndarray, camera: Camera, refine_focal: bool, refine_k1: bool,
                  fix_translations: bool = False, loss: str = "linear",
                  loss_scale_px: float = 1.0, refine_principal_point: bool = False,
-                 principal_point_prior: float = 0.0):
+                 principal_point_prior: float | tuple[float, float] = 0.0):
         if loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
         self.loss = loss
@@ -194,10 +221,13 @@ class BAProblem:
         self.refine_focal = refine_focal
         self.refine_k1 = refine_k1
         self.refine_pp = refine_principal_point
-        sigma = principal_point_prior * max(camera.width, camera.height)
-        #: weight of the principal point prior residuals (0: none)
-        self.pp_weight = (self.loss_scale_px / sigma if refine_principal_point and sigma > 0
-                          else 0.0)
+        sigma = np.broadcast_to(np.asarray(principal_point_prior, dtype=np.float64),
+                                (2,)) * max(camera.width, camera.height)
+        #: weights of the principal point prior residuals, per axis (0: none)
+        self.pp_weight = (np.where(sigma > 0, self.loss_scale_px / np.where(sigma > 0, sigma, 1),
+                                   0.0) if refine_principal_point else np.zeros(2))
+        if (self.pp_weight > 0).any() and not (self.pp_weight > 0).all():
+            raise ValueError("principal_point_prior: both axes or neither need a prior")
         self.pp0 = np.array([camera.cx, camera.cy], dtype=np.float64)
         self.fix_translations = fix_translations
         T = R0.shape[0]
@@ -233,6 +263,19 @@ class BAProblem:
         if self.refine_pp:
             x[self.off_c:self.off_c + 2] = (camera.cx, camera.cy)
         return x
+
+    def camera_columns(self) -> np.ndarray:
+        """[nc] rotation and translation columns frame by frame, then the intrinsics."""
+        F = self.free_frames.size
+        per_frame = [3 * np.arange(F)[:, None] + np.arange(3)[None]]
+        if self.n_trans:
+            per_frame.append(self.off_t + 3 * np.arange(F)[:, None] + np.arange(3)[None])
+        cols = np.concatenate(per_frame, axis=1).ravel()
+        return np.r_[cols, np.arange(self.off_f, self.n_params)].astype(np.int64)
+
+    def point_columns(self) -> np.ndarray:
+        """[3P] point columns, point by point."""
+        return np.arange(self.off_X, self.off_f, dtype=np.int64)
 
     def principal_point(self, x: np.ndarray) -> tuple[float, float]:
         """(cx, cy) at x, pixels."""
@@ -287,7 +330,7 @@ class BAProblem:
                 for k in range(2):
                     rows.append(r)
                     cols.append(np.full(M, self.off_c + k))
-        self.n_prior = 2 if self.pp_weight > 0 else 0
+        self.n_prior = 2 if (self.pp_weight > 0).all() else 0
         if self.n_prior:  # prior rows after the observations' rows
             rows.append(2 * M + np.arange(2))
             cols.append(self.off_c + np.arange(2))
@@ -392,7 +435,7 @@ class BAProblem:
                 parts += [Gw[:, axis, 0], Gw[:, axis, 1]]
             per_axis += parts
         if self.n_prior:
-            per_axis.append(np.full(2, self.pp_weight))
+            per_axis.append(np.array(self.pp_weight, dtype=np.float64))
         data = np.concatenate(per_axis)
         return csr_matrix((data[self._perm], self._indices, self._indptr),
                           shape=(2 * M + self.n_prior, self.n_params))
@@ -473,6 +516,16 @@ def bundle_adjust(
         raise ValueError(f"loss must be one of {LOSSES}, got {opts.loss!r}")
     if opts.tr_solver not in ("lsmr", "exact"):
         raise ValueError(f"tr_solver must be 'lsmr' or 'exact', got {opts.tr_solver!r}")
+    if opts.preconditioner not in PRECONDITIONERS:
+        raise ValueError(f"preconditioner must be one of {PRECONDITIONERS}, "
+                         f"got {opts.preconditioner!r}")
+    if opts.preconditioner == "schur" and opts.tr_solver != "lsmr":
+        raise ValueError("preconditioner 'schur' needs tr_solver 'lsmr'")
+    if opts.preconditioner == "auto":
+        has_pose = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        n_free = int(np.unique(obs.frame[has_pose[obs.frame]]).size)
+        schur = opts.tr_solver == "lsmr" and n_free <= opts.max_schur_frames
+        opts = replace(opts, preconditioner="schur" if schur else "block_jacobi")
     R = R.copy()
     t = t.copy()
     X = points.copy()
@@ -496,44 +549,22 @@ def bundle_adjust(
         t_start = time.perf_counter()
         prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
                          opts.fix_translations, opts.loss, opts.loss_scale_px,
-                         opts.refine_principal_point, opts.principal_point_prior)
+                         opts.refine_principal_point, _pp_prior(opts))
         x_ref = prob.pack(t, X, cam)
         t_fixed = t
-        P = block_jacobi(prob.jacobian(x_ref, t_fixed), prob)
-
-        def fun(y, prob=prob, P=P, x_ref=x_ref, t_fixed=t_fixed):
-            if callback is not None:
-                callback()
-            return prob.residuals(x_ref + P @ y, t_fixed)
-
-        def jac(y, prob=prob, P=P, x_ref=x_ref, t_fixed=t_fixed):
-            return (prob.jacobian(x_ref + P @ y, t_fixed) @ P).tocsr()
-
-        tr_options = {}
-        if opts.tr_solver == "lsmr":
-            # LSMR's default tolerances stop it after a step or two on BA (the residual is
-            # dominated by noise): iterate to lsmr_max_iterations instead
-            tr_options = {"atol": opts.lsmr_tolerance, "btol": opts.lsmr_tolerance,
-                          "conlim": 0.0, "maxiter": opts.lsmr_max_iterations}
-        y0 = np.zeros(prob.n_params)
-        initial_cost = 0.5 * float(np.sum(fun(y0) ** 2))
-        res = least_squares(fun, y0, jac=jac, method="trf", loss="linear", x_scale="jac",
-                            tr_solver=opts.tr_solver, tr_options=tr_options,
-                            max_nfev=opts.max_iterations, ftol=opts.function_tolerance,
-                            xtol=opts.parameter_tolerance, gtol=opts.gradient_tolerance,
-                            verbose=opts.verbose)
+        x, res, nfev = _solve(prob, x_ref, t_fixed, opts, callback)
+        initial_cost = res["initial_cost"]
         solve_time += time.perf_counter() - t_start
-        n_eval += int(res.nfev)
-        status = res.message
-        x = x_ref + P @ res.x
+        n_eval += nfev
+        status = res["message"]
         Rn, tn, Xp, fx, k1 = prob.unpack(x, t_fixed)
-        final_cost = float(res.cost)
+        final_cost = res["cost"]
         R, t = Rn, tn
         X[tracks] = Xp
         cx, cy = prob.principal_point(x)
         cam = Camera(cam.width, cam.height, fx, fx * prob.aspect, cx, cy, k1)
         logger.debug("BA round %d: %d obs, %d points, cost %.6g -> %.6g, %d evals, %.2fs, f=%.2f",
-                     rnd, len(sub), tracks.size, initial_cost, final_cost, res.nfev,
+                     rnd, len(sub), tracks.size, initial_cost, final_cost, nfev,
                      time.perf_counter() - t_start, fx)
         if rnd == opts.num_rounds - 1:
             break
@@ -547,3 +578,132 @@ def bundle_adjust(
     return BundleAdjustmentResult(R=R, t=t, points=X, camera=cam, obs_inlier=active,
                                   initial_cost=initial_cost, final_cost=final_cost,
                                   num_evaluations=n_eval, solve_time_s=solve_time, status=status)
+
+
+def _solve(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
+           opts: BundleAdjustmentOptions, callback: Callable[[], None] | None
+           ) -> tuple[np.ndarray, dict, int]:
+    """least_squares on one problem from x_ref; returns x, {initial_cost, cost, message}, nfev.
+
+    With the Schur preconditioner least_squares runs in segments of residual evaluations,
+    each from a preconditioner rebuilt at the current point (the robust weights change a
+    lot in the first iterations, which a stale preconditioner pays for in LSMR iterations):
+    `schur_refresh_evaluations` for the first, doubling after each, until least_squares
+    converges or `max_iterations` evaluations are spent.
+    """
+    tr_options = {}
+    if opts.tr_solver == "lsmr":
+        # LSMR's default tolerances stop it after a step or two on BA (the residual is
+        # dominated by noise): iterate to lsmr_max_iterations instead
+        tr_options = {"atol": opts.lsmr_tolerance, "btol": opts.lsmr_tolerance,
+                      "conlim": 0.0, "maxiter": opts.lsmr_max_iterations}
+
+    def run(x0: np.ndarray, max_nfev: int, radius: float = 1.0):
+        J0 = prob.jacobian(x0, t_fixed)
+        r0 = prob.residuals(x0, t_fixed)
+        if opts.preconditioner == "schur":
+            # least_squares stays the solver: the Schur complement enters as a constant
+            # change of variables (sfm.schur), J as a LinearOperator for its LSMR
+            pre = SchurPreconditioner(J0, prob.camera_columns(), prob.point_columns(),
+                                      point_floor=opts.schur_point_floor)
+
+            def to_x(y):
+                return x0 + pre.to_x(y)
+
+            def jac(y):
+                return pre.operator(J0 if not y.any() else prob.jacobian(to_x(y), t_fixed))
+
+            # trust region in y: the first Gauss-Newton step (about P^T J^T r, J P being
+            # near-orthonormal) fits in the initial radius
+            g = pre.from_x_dual(J0.T @ r0)
+            x_scale = max(radius * float(np.linalg.norm(g)), 1e-12)
+        else:
+            P = block_jacobi(J0, prob)
+
+            def to_x(y):
+                return x0 + P @ y
+
+            def jac(y):
+                return (prob.jacobian(to_x(y), t_fixed) @ P).tocsr()
+
+            x_scale = "jac"
+
+        def fun(y):
+            if callback is not None:
+                callback()
+            return r0 if not y.any() else prob.residuals(to_x(y), t_fixed)
+
+        y0 = np.zeros(prob.n_params)
+        res = least_squares(fun, y0, jac=jac, method="trf", loss="linear", x_scale=x_scale,
+                            tr_solver=opts.tr_solver, tr_options=dict(tr_options),
+                            max_nfev=max_nfev, ftol=opts.function_tolerance,
+                            xtol=opts.parameter_tolerance, gtol=opts.gradient_tolerance,
+                            verbose=opts.verbose)
+        return to_x(res.x), res
+
+    initial_cost = 0.5 * float(np.sum(prob.residuals(x_ref, t_fixed) ** 2))
+    if opts.preconditioner != "schur":
+        x, res = run(x_ref, opts.max_iterations)
+        return x, {"initial_cost": initial_cost, "cost": float(res.cost),
+                   "message": res.message}, int(res.nfev)
+    x, left, nfev = x_ref, opts.max_iterations, 0
+    segment = max(opts.schur_refresh_evaluations, 2)
+    cost, radius, message = initial_cost, 1.0, ""
+    while left > 0:
+        x_new, res = run(x, min(segment, left), radius)
+        nfev += int(res.nfev)
+        left -= int(res.nfev)
+        new_cost = float(res.cost)
+        message = res.message
+        if res.x.any() and new_cost < cost:  # a step was accepted
+            converged = cost - new_cost <= opts.function_tolerance * cost
+            x, cost = x_new, new_cost
+            radius = min(4.0 * radius, 1.0)
+            if converged or res.status > 0:
+                break
+        else:  # no step accepted: a smaller trust region from the next preconditioner
+            radius *= 0.25
+            if radius < 1e-8:
+                break
+        segment = min(2 * segment, opts.schur_max_segment_evaluations)
+    return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
+
+
+def principal_point_std_px(R: np.ndarray, t: np.ndarray, points: np.ndarray, camera: Camera,
+                           obs: Observations, root: int, options: BundleAdjustmentOptions,
+                           sigma_px: float) -> np.ndarray:
+    """Standard deviations of (cx, cy) at a BA solution, from the reduced camera system.
+
+    The covariance of the parameters is sigma^2 (J^T J)^-1 (J of the robustified, weighted
+    residuals, the principal point prior included); its intrinsics block is that of the
+    inverse of the Schur complement S (points eliminated), see sfm.schur.
+
+    Args:
+        R, t, points, camera, obs, root: a BA solution and its observations (all kept).
+        options: the BA options (loss, prior; the principal point is refined here).
+        sigma_px: noise level per axis, pixels.
+    Returns:
+        [2] standard deviations of cx and cy, pixels.
+    """
+    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1) & (obs.weight > 0)
+    sub = obs.subset(ok)
+    prob = BAProblem(R, sub, np.unique(np.r_[sub.frame, root]), root, np.unique(sub.track),
+                     camera, options.refine_focal, options.refine_k1,
+                     options.fix_translations, options.loss, options.loss_scale_px, True,
+                     _pp_prior(options))
+    x = prob.pack(t, points, camera)
+    pre = SchurPreconditioner(prob.jacobian(x, t), prob.camera_columns(),
+                              prob.point_columns(), point_floor=options.schur_point_floor)
+    # the principal point's columns are the last two of the reduced system
+    E = np.zeros((pre.nc, 2))
+    E[-2:, :] = np.eye(2)
+    Z = scipy.linalg.cho_solve((pre.L, True), E)
+    return sigma_px * np.sqrt(np.maximum(np.diag(Z[-2:, :]), 0.0))
+
+
+def _pp_prior(opts: BundleAdjustmentOptions) -> float | tuple[float, float]:
+    """The principal point prior sigmas, per axis where given."""
+    if opts.principal_point_prior_xy is not None:
+        return tuple(opts.principal_point_prior_xy)
+    return opts.principal_point_prior

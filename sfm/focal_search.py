@@ -63,6 +63,9 @@ class FocalSearchOptions:
     refine: bool = True
     #: BA effort per candidate (the subset is small; the full BA refines later)
     max_ba_iterations: int = 30
+    #: candidates' BA refines the principal point (focal held): with it at the image
+    #: centre, an off-centre principal point biases which focal fits best
+    refine_principal_point: bool = True
     ba_rounds: int = 2
 
 

@@ -72,7 +72,7 @@ class PositioningResult:
 def _segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
     """Sum rows of values [M, ...] by index [M] into [n, ...]."""
     out = np.zeros((n,) + values.shape[1:])
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
     acc = out.reshape(n, -1)
     for k in range(flat.shape[1]):
         acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
@@ -276,6 +276,7 @@ def resect_translations(R: np.ndarray, m: np.ndarray, frame: np.ndarray, X: np.n
     for _ in range(max(num_iterations, 1)):
         A = _segment_sum(w[:, None, None] * np.einsum("mki,mkj->mij", c, c), frame, num_frames)
         b = _segment_sum(w[:, None] * np.einsum("mki,mk->mi", c, rhs), frame, num_frames)
+        ok &= np.trace(A, axis1=1, axis2=2) > 0  # every observation lost (behind the camera)
         A[~ok] = np.eye(3)
         A += 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(3)
         tt = np.linalg.solve(A, b[..., None])[..., 0]

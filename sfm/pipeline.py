@@ -6,7 +6,11 @@
     3. rotation_averaging   chordal init + L1 / Geman-McClure IRLS, rotation-error filter
     4. global_positioning   track selection, joint cameras-and-points positioning
     5. triangulation        multi-view triangulation with angle and cheirality checks
-    6. bundle_adjustment    robust global BA (scipy least_squares, analytic sparse Jacobian)
+    6. bundle_adjustment    robust global BA (scipy least_squares, analytic sparse Jacobian,
+                            Schur-complement change of variables); poorly constrained
+                            principal point axes held at the centre; tracks failing a
+                            chi-square test on their residuals (mislabelled movers) dropped
+                            and BA run again
     7. final_triangulation  every static track against the final cameras, inlier flags
 
 `PipelineOptions.skip` names stages to skip: self_calibration (use the focal prior),
@@ -30,18 +34,29 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from sfm.bundle_adjustment import BundleAdjustmentOptions, bundle_adjust
+from sfm.bundle_adjustment import (
+    BundleAdjustmentOptions,
+    BundleAdjustmentResult,
+    bundle_adjust,
+    principal_point_std_px,
+)
 from sfm.errors import SfmCancelled, SfmError
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
-from sfm.scene import Camera, Reconstruction, TrackSet, ViewGraph
+from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
 from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
 from sfm.threads import blas_threads
-from sfm.track_filters import TrackSelectionOptions, select_tracks
-from sfm.triangulation import TriangulationOptions, triangulate_tracks
+from sfm.track_filters import (
+    TrackRejectionOptions,
+    TrackSelectionOptions,
+    inconsistent_tracks,
+    noise_sigma_px,
+    select_tracks,
+)
+from sfm.triangulation import TriangulationOptions, reprojection_errors, triangulate_tracks
 from sfm.view_graph import ViewGraphOptions, build_view_graph
 from sfm.view_graph_filters import (
     filter_pairs_by_inliers,
@@ -107,14 +122,25 @@ class PipelineOptions:
         default_factory=GlobalPositioningOptions)
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
     bundle_adjustment: BundleAdjustmentOptions = field(default_factory=BundleAdjustmentOptions)
+    #: after BA: tracks whose residuals fail a chi-square test are dropped and BA re-runs
+    track_rejection: TrackRejectionOptions = field(default_factory=TrackRejectionOptions)
     #: refine the focal length in BA when intrinsics are given too
     refine_given_intrinsics: bool = False
     #: refine the principal point in BA with the focal (unknown intrinsics, or given and
-    #: refined), from the image centre with a weak prior (BundleAdjustmentOptions).
-    #: Off by default: on orbits it trades with the pitch of every camera (0.5 deg rotation
-    #: error on tests/sfm's orbit); on forward motion with an off-centre principal point it
-    #: removes a few percent of focal bias (synth eval clip 4: +3.2 % -> +1.8 %)
-    refine_principal_point: bool = False
+    #: refined), from the image centre with a weak prior (BundleAdjustmentOptions); axes
+    #: the data hardly constrain are then held at the centre (max_principal_point_std_px).
+    #: With it at the centre an off-centre principal point biases the focal by several
+    #: percent even at the BA optimum from ground truth (synth eval clips: +1.4 % sideways,
+    #: +7.7 % forward, +10 % orbit)
+    refine_principal_point: bool = True
+    #: refine the principal point of given intrinsics (with the prior; the focal stays fixed
+    #: unless refine_given_intrinsics); the focal search's candidates use it
+    refine_given_principal_point: bool = False
+    #: after BA, an axis of the principal point whose standard deviation (data only, no
+    #: prior) exceeds this goes back to the image centre and is held there, and BA runs
+    #: again: sideways and orbiting cameras hardly constrain cy, which then trades with the
+    #: pitch of every camera (0: no check)
+    max_principal_point_std_px: float = 2.0
     #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
     #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
@@ -255,7 +281,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             stats["self_calibration"].update(focal_px=focal, source=source)
 
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
+    rejected = np.zeros(N, bool)  # tracks dropped after BA (see _reject_tracks)
     for calibration_pass in range(max(passes, 1)):
+        static = static & ~rejected[:, None]
         stats["calibration_passes"] = calibration_pass + 1
         # 2. view graph
         with run.stage("view_graph"):
@@ -305,6 +333,12 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             t = pos.t
             R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
             points = pos.points
+            posed = np.isfinite(t).all(axis=1)
+            if not posed.any():
+                raise SfmError("no camera could be positioned: the static tracks do not agree "
+                               "on one rigid scene")
+            if not posed[root]:  # positioning gave up on the root: BA's gauge moves on
+                root = int(np.flatnonzero(posed)[0])
 
         # 5. triangulation
         with run.stage("triangulation"):
@@ -322,6 +356,12 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 ba_opts = _ba_options(opts, given)
                 ba = bundle_adjust(R, t, points, camera, ba_obs, root, ba_opts,
                                    callback=lambda: run.report(0.5))
+                ba, ba_opts = _check_principal_point(ba, ba_obs, root, ba_opts, opts, stats,
+                                                     lambda: run.report(0.5))
+                ba, dropped = _reject_tracks(ba, ba_obs, root, N, ba_opts, opts.track_rejection,
+                                             lambda: run.report(0.5))
+                rejected |= dropped
+                stats["num_rejected_tracks"] = int(rejected.sum())
                 R, t, camera = ba.R, ba.t, ba.camera
                 stats["bundle_adjustment"] = {
                     "initial_cost": ba.initial_cost, "final_cost": ba.final_cost,
@@ -338,7 +378,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     # 7. final triangulation of every static track
     with run.stage("final_triangulation"):
-        all_obs = ts.observations(static)
+        all_obs = ts.observations(static & ~rejected[:, None])
         posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
         tri = triangulate_tracks(R, t, camera.K, all_obs, N, opts.triangulation, k1=camera.k1)
         per_frame = np.bincount(all_obs.frame[tri.obs_inlier], minlength=T)
@@ -352,6 +392,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
+    _check_not_collapsed(cam_from_world[registered], tri.points[tri.valid])
     stats["num_registered"] = int(registered.sum())
     stats["num_points"] = int(tri.valid.sum())
     errs = tri.error_px[tri.obs_inlier]
@@ -367,6 +408,25 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                           stats=stats, view_graph=graph)
 
 
+#: camera-centre spread / median point distance below which the cameras have collapsed
+COLLAPSE_RATIO = 1e-4
+
+
+def _check_not_collapsed(cam_from_world: np.ndarray, points: np.ndarray) -> None:
+    """Raise SfmError when the registered cameras ([K, 4, 4]) sit on one point while the
+    points ([M, 3]) are at finite distance: translation fell into the scale gauge (BA on
+    tracks that barely constrain it), which would otherwise pass as a trajectory."""
+    if len(cam_from_world) < 2 or len(points) == 0:
+        return
+    centres = -np.einsum("tji,tj->ti", cam_from_world[:, :3, :3], cam_from_world[:, :3, 3])
+    spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    distance = float(np.median(np.linalg.norm(points - centres.mean(0), axis=1)))
+    if not spread > COLLAPSE_RATIO * distance:
+        raise SfmError(f"the camera path collapsed to a point (spread {spread:.2g} vs point "
+                       f"distance {distance:.2g}): the tracks do not constrain the camera "
+                       "translation; no trajectory is reported")
+
+
 def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
                         opts: PipelineOptions) -> Reconstruction:
     """The pipeline on a focal-search subset with a given camera (see sfm.focal_search)."""
@@ -377,11 +437,78 @@ def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
     # no triangulation-angle check: it passes more points at short focals (wider rays),
     # which would bias the scores towards them
     tri = replace(opts.triangulation, min_tri_angle_deg=0.0)
-    sub_opts = replace(opts, bundle_adjustment=ba, triangulation=tri,
+    # no track rejection either: it costs a BA per candidate (the truncated score is robust)
+    rej = replace(opts.track_rejection, enabled=False)
+    sub_opts = replace(opts, bundle_adjustment=ba, triangulation=tri, track_rejection=rej,
+                       max_principal_point_std_px=0.0,
                        refine_given_intrinsics=refine_focal,
+                       refine_given_principal_point=fs.refine_principal_point,
                        max_calibration_passes=1, skip=(), max_blas_threads=None)
     return _reconstruct(sub.xy, sub.visible, (sub.width, sub.height), sub.static_weight,
                         camera, sub_opts, None)
+
+
+def _check_principal_point(ba: BundleAdjustmentResult, obs: Observations, root: int,
+                           ba_opts: BundleAdjustmentOptions, opts: PipelineOptions,
+                           stats: dict, callback: Callable[[], None]
+                           ) -> tuple[BundleAdjustmentResult, BundleAdjustmentOptions]:
+    """Hold poorly constrained principal point axes at the image centre and re-run BA."""
+    if not ba_opts.refine_principal_point or opts.max_principal_point_std_px <= 0:
+        return ba, ba_opts
+    inl = obs.subset(ba.obs_inlier)
+    err, _ = reprojection_errors(ba.R, ba.t, ba.camera.K, inl, ba.points, ba.camera.k1)
+    sigma = max(noise_sigma_px(err), opts.track_rejection.min_sigma_px)
+    data_only = replace(ba_opts, principal_point_prior=0.0, principal_point_prior_xy=None)
+    try:
+        std = principal_point_std_px(ba.R, ba.t, ba.points, ba.camera, inl, root, data_only,
+                                     sigma)
+    except np.linalg.LinAlgError:
+        std = np.full(2, np.inf)
+    weak = ~(std <= opts.max_principal_point_std_px)
+    stats["principal_point_std_px"] = std.tolist()
+    stats["principal_point_held"] = weak.tolist()
+    if not weak.any():
+        return ba, ba_opts
+    cam = ba.camera
+    centre = np.array([(cam.width - 1) / 2.0, (cam.height - 1) / 2.0])
+    cx, cy = np.where(weak, centre, [cam.cx, cam.cy])
+    start = Camera(cam.width, cam.height, cam.fx, cam.fy, float(cx), float(cy), cam.k1)
+    if weak.all():
+        new_opts = replace(ba_opts, refine_principal_point=False)
+    else:
+        prior = ba_opts.principal_point_prior or 0.02
+        new_opts = replace(ba_opts, principal_point_prior_xy=tuple(
+            float(v) for v in np.where(weak, 1e-7, prior)))
+    logger.info("principal point std %.2f, %.2f px: axes %s held at the centre", std[0],
+                std[1], "xy" if weak.all() else ("x" if weak[0] else "y"))
+    ba = bundle_adjust(ba.R, ba.t, ba.points, start, obs, root, new_opts, callback=callback)
+    return ba, new_opts
+
+
+def _reject_tracks(ba: BundleAdjustmentResult, obs: Observations, root: int, N: int,
+                   ba_opts: BundleAdjustmentOptions, opts: TrackRejectionOptions,
+                   callback: Callable[[], None]) -> tuple[BundleAdjustmentResult, np.ndarray]:
+    """Drop tracks whose BA residuals fail the chi-square test, re-run BA; [N] dropped."""
+    dropped = np.zeros(N, bool)
+    if not opts.enabled:
+        return ba, dropped
+    for _ in range(max(opts.num_passes, 0)):
+        inl = obs.subset(ba.obs_inlier)
+        err, _ = reprojection_errors(ba.R, ba.t, ba.camera.K, inl, ba.points, ba.camera.k1)
+        bad, sigma = inconsistent_tracks(inl.track, err, N, opts)
+        bad &= ~dropped
+        if not bad.any():
+            break
+        logger.info("track rejection: %d tracks fail the chi-square test (sigma %.2f px)",
+                    int(bad.sum()), sigma)
+        dropped |= bad
+        keep = ba.obs_inlier & ~dropped[obs.track]
+        ba = bundle_adjust(ba.R, ba.t, ba.points, ba.camera, obs.subset(keep), root, ba_opts,
+                           callback=callback)
+        inlier = np.zeros(len(obs), bool)
+        inlier[np.flatnonzero(keep)[ba.obs_inlier]] = True
+        ba.obs_inlier = inlier
+    return ba, dropped
 
 
 def _average(graph: ViewGraph, T: int, opts: RotationAveragingOptions,
@@ -399,7 +526,7 @@ def _ba_options(opts: PipelineOptions, given: Camera | None) -> BundleAdjustment
     if given is not None and not opts.refine_given_intrinsics:
         ba.refine_focal = False
         ba.refine_k1 = False
-        ba.refine_principal_point = False
+        ba.refine_principal_point = opts.refine_given_principal_point
     return ba
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
-__all__ = ["TrackSelectionOptions", "select_tracks"]
+__all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
+           "noise_sigma_px", "inconsistent_tracks"]
 
 
 @dataclass
@@ -66,3 +68,84 @@ def select_tracks(
         cand = order[usable[order, frame] & ~selected[order]]
         selected[cand[:need]] = True
     return selected
+
+
+@dataclass
+class TrackRejectionOptions:
+    """Tracks whose BA residuals are too large for the noise (mislabelled movers): dropped,
+    and BA runs again without them."""
+
+    enabled: bool = True
+    #: a track is rejected when its chi-square p-value is below this
+    max_p_value: float = 1e-4
+    #: reject-and-re-run-BA passes
+    num_passes: int = 2
+    #: re-estimations of the noise level without the rejected tracks, per pass
+    num_sigma_iterations: int = 2
+    #: the estimated noise level is never taken below this (noiseless input: residuals at
+    #: round-off level are no evidence of motion), pixels
+    min_sigma_px: float = 0.1
+
+
+def noise_sigma_px(error_px: np.ndarray) -> float:
+    """Robust per-axis noise sigma from 2D reprojection error norms.
+
+    For isotropic Gaussian noise of sigma per axis |e|^2 / sigma^2 is chi-square with two
+    degrees of freedom, whose median is 2 ln 2: sigma = sqrt(median(|e|^2) / (2 ln 2)).
+
+    Args:
+        error_px: [M] reprojection error norms, pixels (non-finite values ignored).
+    Returns:
+        sigma in pixels (nan when no finite error).
+    """
+    e = np.asarray(error_px, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return float("nan")
+    return float(np.sqrt(np.median(e * e) / (2.0 * np.log(2.0))))
+
+
+def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int,
+                        options: TrackRejectionOptions | None = None,
+                        sigma_px: float | None = None) -> tuple[np.ndarray, float]:
+    """Tracks whose reprojection errors fail a chi-square test at the noise level.
+
+    A static track of L observations refined by BA has sum |e|^2 / sigma^2 distributed as
+    chi-square with 2L - 3 degrees of freedom (3: its point). A slowly moving point labelled
+    static fits the epipolar geometry of short baselines but not all its views at once: its
+    errors are larger on average, which the sum over a long track makes significant.
+
+    Args:
+        track: [M] track index of each observation. error_px: [M] its error norm, pixels.
+        num_tracks: N. options: test level and sigma iterations.
+        sigma_px: the noise level; None: estimated (noise_sigma_px, at least
+            options.min_sigma_px), then re-estimated without the rejected tracks.
+    Returns:
+        rejected [N] bool (tracks with at least two observations only), sigma_px used.
+    """
+    opts = options or TrackRejectionOptions()
+    track = np.asarray(track, dtype=np.int64)
+    e = np.asarray(error_px, dtype=np.float64)
+    if track.shape != e.shape:
+        raise ValueError(f"track and error_px must have one shape, got {track.shape}, {e.shape}")
+    ok = np.isfinite(e)
+    track, e = track[ok], e[ok]
+    count = np.bincount(track, minlength=num_tracks)
+    sq = np.bincount(track, e * e, minlength=num_tracks)
+    dof = np.maximum(2 * count - 3, 1)
+    rejected = np.zeros(num_tracks, bool)
+    fixed = sigma_px is not None
+    sigma = float(sigma_px) if fixed else max(noise_sigma_px(e), opts.min_sigma_px)
+    if not np.isfinite(sigma) or sigma <= 0:
+        return rejected, sigma
+    for _ in range(1 if fixed else max(opts.num_sigma_iterations, 1)):
+        p = chi2.sf(sq / sigma**2, dof)
+        rejected = (count >= 2) & (p < opts.max_p_value)
+        if fixed:
+            break
+        kept = ~rejected[track]
+        new_sigma = max(noise_sigma_px(e[kept]), opts.min_sigma_px) if kept.any() else sigma
+        if not np.isfinite(new_sigma) or abs(new_sigma - sigma) < 1e-3 * sigma:
+            break
+        sigma = new_sigma
+    return rejected, sigma

@@ -67,7 +67,7 @@ class TriangulationResult:
 
 def _segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
     out = np.zeros((n,) + values.shape[1:])
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
     acc = out.reshape(n, -1)
     for k in range(flat.shape[1]):
         acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)

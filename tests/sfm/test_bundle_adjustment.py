@@ -125,3 +125,23 @@ def test_ba_recovers_an_offset_principal_point():
     assert res.camera.cx == pytest.approx(true.cx, abs=0.5)
     assert res.camera.cy == pytest.approx(true.cy, abs=0.5)
     assert res.camera.fx == pytest.approx(true.fx, rel=2e-3)
+
+
+def test_per_axis_principal_point_prior():
+    clip, R, t, X, ts = _scene()
+    obs = ts.observations()
+    cam = Camera(clip.width, clip.height, 510.0, 510.0, 321.0, 238.0)
+    prob = BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, False, False,
+                     "huber", 1.0, refine_principal_point=True,
+                     principal_point_prior=(0.02, 1e-4))
+    x = prob.pack(t, X, cam)
+    x[prob.off_c:prob.off_c + 2] += (3.0, 2.0)
+    r = prob.residuals(x, t)
+    # prior residuals: loss_scale * (c - c0) / (sigma * max(W, H)) per axis
+    assert np.allclose(r[-2:], [3.0 / (0.02 * 640), 2.0 / (1e-4 * 640)])
+    J = prob.jacobian(x, t).toarray()
+    J_fd = approx_derivative(lambda v: prob.residuals(v, t), x, method="3-point")
+    assert np.abs(J - J_fd).max() < 1e-5 * np.abs(J).max()
+    with pytest.raises(ValueError, match="both axes or neither"):
+        BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, False, False,
+                  refine_principal_point=True, principal_point_prior=(0.02, 0.0))

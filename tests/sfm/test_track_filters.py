@@ -25,3 +25,39 @@ def test_select_tracks_caps_observations():
     sel = select_tracks(usable, np.ones(300), TrackSelectionOptions(
         max_tracks=200, max_observations=2000, min_tracks_per_frame=10))
     assert sel.sum() == 40  # 40 tracks x 50 frames fill the 2,000-observation budget
+
+
+def test_noise_sigma_closed_form():
+    from sfm.track_filters import noise_sigma_px
+
+    rng = np.random.default_rng(0)
+    e = np.linalg.norm(rng.normal(0, 0.7, (200_000, 2)), axis=1)
+    assert noise_sigma_px(np.r_[e, np.inf]) == pytest.approx(0.7, rel=0.01)
+    assert np.isnan(noise_sigma_px(np.array([np.inf])))
+
+
+def test_inconsistent_tracks_rejects_inflated_errors():
+    from sfm.track_filters import TrackRejectionOptions, inconsistent_tracks
+
+    rng = np.random.default_rng(1)
+    N, L = 200, 40
+    track = np.repeat(np.arange(N), L)
+    scale = np.where(np.arange(N) < 10, 2.0, 1.0)  # ten tracks with twice the noise
+    e = np.linalg.norm(rng.normal(0, 0.5, (N * L, 2)), axis=1) * scale[track]
+    rejected, sigma = inconsistent_tracks(track, e, N + 1)
+    assert sigma == pytest.approx(0.5, rel=0.05)
+    assert rejected[:10].all()
+    assert rejected[10:].sum() <= 2 and not rejected[N]
+    fixed, s = inconsistent_tracks(track, e, N + 1, TrackRejectionOptions(), sigma_px=5.0)
+    assert s == 5.0 and not fixed.any()
+    with pytest.raises(ValueError, match="one shape"):
+        inconsistent_tracks(track[:-1], e, N)
+
+
+def test_noiseless_tracks_are_kept():
+    from sfm.track_filters import inconsistent_tracks
+
+    track = np.repeat(np.arange(50), 10)
+    e = np.random.default_rng(2).random(500) * 1e-6  # round-off level residuals
+    rejected, sigma = inconsistent_tracks(track, e, 50)
+    assert sigma == 0.1 and not rejected.any()

@@ -1,0 +1,194 @@
+"""Schur-complement preconditioning of BA for LSMR: points eliminated by a change of variables.
+
+scipy's least_squares has no Schur-complement linear solver; with `tr_solver='lsmr'` it
+takes the Jacobian as a LinearOperator. We hand it J P for a constant change of variables
+x = x_ref + P y built at x_ref, which does the point elimination of a Schur solver:
+
+    P = [[P_c,              0  ],        c: cameras (rotation, translation) and intrinsics
+         [-H_pp^-1 H_pc P_c, Q  ]]       p: points,  Q = H_pp^(-1/2) (3x3 per point)
+
+with H = J^T J at x_ref. A camera step moves every point by its optimal response
+-H_pp^-1 H_pc dc, so at x_ref the columns of J P are orthogonal between the two blocks:
+
+    (J P)^T (J P) = [[P_c^T S P_c, 0], [0, I]],   S = H_cc - H_cp H_pp^-1 H_pc
+
+(S is the reduced camera system of Ceres' Schur solvers). With P_c = L^-T, L L^T = S + mu
+(dense Cholesky; S is at most a few thousand columns for video), J P has orthonormal
+columns at x_ref except along the free scale gauge, and LSMR needs a handful of iterations
+per Gauss-Newton step where block-Jacobi preconditioning needs hundreds. Away from x_ref
+(the solver moves) the product stays well conditioned; `bundle_adjust` rebuilds P at
+every round.
+
+S is accumulated as sum_j A_j^T A_j, A_j = Q_j H_pc_j, in dense chunks of points sorted by
+their first camera column (video tracks see a window of frames: each chunk spans few
+columns), with BLAS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+from scipy.sparse import csr_matrix
+from scipy.sparse.linalg import LinearOperator
+
+__all__ = ["SchurPreconditioner", "point_blocks", "block_inverse_sqrt"]
+
+
+def point_blocks(J_p: csr_matrix, num_points: int) -> np.ndarray:
+    """The 3x3 diagonal blocks of J_p^T J_p.
+
+    Args:
+        J_p: [R, 3P] sparse Jacobian of the point columns (point j in columns 3j..3j+2).
+        num_points: P.
+    Returns:
+        [P, 3, 3] float64 blocks.
+    """
+    H = (J_p.T @ J_p).tocoo()
+    keep = H.row // 3 == H.col // 3
+    blocks = np.zeros((num_points, 3, 3))
+    np.add.at(blocks, (H.row[keep] // 3, H.row[keep] % 3, H.col[keep] % 3), H.data[keep])
+    return blocks
+
+
+def block_inverse_sqrt(H: np.ndarray, rel_floor: float = 1e-10
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """H^(-1/2) and H^-1 of symmetric PSD blocks, eigenvalues floored at rel_floor * max.
+
+    Args:
+        H: [B, k, k] symmetric blocks.
+    Returns:
+        inv_sqrt [B, k, k], inv [B, k, k].
+    """
+    w, V = np.linalg.eigh(H)
+    w = np.maximum(w, rel_floor * np.maximum(w[:, -1:], 1e-300))
+    Vt = np.swapaxes(V, 1, 2)
+    return (V * w[:, None, :] ** -0.5) @ Vt, (V / w[:, None, :]) @ Vt
+
+
+class SchurPreconditioner:
+    """The change of variables x = x_ref + P y of the module docstring.
+
+    Args:
+        J: [R, n] Jacobian at x_ref (CSR).
+        camera_cols: [nc] the columns of J that are camera or intrinsic parameters, in the
+            order the reduced system uses (per frame together, intrinsics last).
+        point_cols: [3P] the point columns, point by point (x, y, z).
+        frame_of_col: [nc] frame index of each camera column (-1 for intrinsics), to order
+            the points for the chunked accumulation.
+        damping: relative Tikhonov term on S's diagonal (the scale gauge is free).
+        chunk_entries: target size of the dense chunks of A, entries.
+    """
+
+    def __init__(self, J: csr_matrix, camera_cols: np.ndarray, point_cols: np.ndarray,
+                 damping: float = 1e-9, chunk_entries: int = 2_000_000,
+                 point_floor: float = 1e-10):
+        J = J.tocsc()
+        self.n = J.shape[1]
+        self.cam_cols = np.asarray(camera_cols, np.int64)
+        self.pt_cols = np.asarray(point_cols, np.int64)
+        if self.cam_cols.size + self.pt_cols.size != self.n:
+            raise ValueError("camera and point columns must partition the parameters")
+        nc, P = self.cam_cols.size, self.pt_cols.size // 3
+        J_c = J[:, self.cam_cols].tocsr()
+        J_p = J[:, self.pt_cols].tocsr()
+        self.Q_blocks, Hpp_inv = block_inverse_sqrt(point_blocks(J_p, P), point_floor)
+        Hpp_inv_sp = _block_diag(Hpp_inv)
+        self.Q = _block_diag(self.Q_blocks)
+        B = (J_p.T @ J_c).tocsr()  # [3P, nc] = H_pc
+        self.G = (Hpp_inv_sp @ B).tocsr()  # [3P, nc] = H_pp^-1 H_pc
+        self.G_T = self.G.T.tocsr()
+        S = (J_c.T @ J_c).toarray()
+        if P:
+            S -= _gram_chunked((self.Q @ B).tocsr(), chunk_entries)
+        S = 0.5 * (S + S.T)
+        d = np.maximum(np.diag(S), 0.0)
+        scale = max(float(d.max(initial=0.0)), 1e-300)
+        mu = damping
+        for _ in range(8):
+            try:
+                self.L = scipy.linalg.cholesky(S + np.diag(mu * d + 1e-12 * mu * scale),
+                                               lower=True)
+                break
+            except np.linalg.LinAlgError:
+                mu *= 100.0
+        else:
+            raise np.linalg.LinAlgError("reduced camera system is not positive definite")
+        self.nc, self.num_points = nc, P
+
+    def to_x(self, y: np.ndarray) -> np.ndarray:
+        """[n] parameter step P y, in J's column layout."""
+        dc = scipy.linalg.solve_triangular(self.L, y[:self.nc], lower=True, trans="T")
+        dp = self.Q @ y[self.nc:] - self.G @ dc
+        x = np.empty(self.n)
+        x[self.cam_cols] = dc
+        x[self.pt_cols] = dp
+        return x
+
+    def from_x_dual(self, g: np.ndarray) -> np.ndarray:
+        """[n] P^T g for a gradient-like g in J's column layout."""
+        g_c, g_p = g[self.cam_cols], g[self.pt_cols]
+        y_c = scipy.linalg.solve_triangular(self.L, g_c - self.G_T @ g_p, lower=True)
+        return np.concatenate([y_c, self.Q @ g_p])
+
+    def operator(self, J: csr_matrix) -> LinearOperator:
+        """J P as a LinearOperator [R, n] (J at any x, same sparsity as at x_ref)."""
+        JT = J.T.tocsr()
+
+        def matvec(v):
+            return J @ self.to_x(np.ravel(v))
+
+        def rmatvec(u):
+            return self.from_x_dual(JT @ np.ravel(u))
+
+        def matmat(V):
+            return np.column_stack([matvec(V[:, k]) for k in range(V.shape[1])])
+
+        return LinearOperator(J.shape, matvec=matvec, rmatvec=rmatvec, matmat=matmat,
+                              dtype=np.float64)
+
+
+def _block_diag(blocks: np.ndarray) -> csr_matrix:
+    """[Bk, Bk] CSR matrix of [B, k, k] blocks on the diagonal."""
+    B, k, _ = blocks.shape
+    base = k * np.arange(B)[:, None, None]
+    rows = np.broadcast_to(base + np.arange(k)[None, :, None], blocks.shape).ravel()
+    cols = np.broadcast_to(base + np.arange(k)[None, None, :], blocks.shape).ravel()
+    return csr_matrix((blocks.ravel(), (rows, cols)), shape=(B * k, B * k))
+
+
+def _gram_chunked(A: csr_matrix, chunk_entries: int) -> np.ndarray:
+    """A^T A as a dense array, from dense chunks of rows of A over their column span.
+
+    Rows are sorted by their first non-zero column, so a chunk of video tracks spans a
+    window of frames; the columns present in most rows (the intrinsics) are added to every
+    chunk.
+    """
+    n = A.shape[1]
+    out = np.zeros((n, n))
+    A = A.tocsr()
+    A.sort_indices()
+    col_count = np.bincount(A.indices, minlength=n)
+    tail = np.flatnonzero(col_count > 0.5 * A.shape[0])
+    body = np.ones(n, bool)
+    body[tail] = False
+    row_of = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    keep = body[A.indices]
+    lo = np.full(A.shape[0], n, np.int64)
+    hi = np.full(A.shape[0], -1, np.int64)
+    np.minimum.at(lo, row_of[keep], A.indices[keep])
+    np.maximum.at(hi, row_of[keep], A.indices[keep])
+    rows = np.flatnonzero(np.diff(A.indptr) > 0)
+    order = rows[np.argsort(lo[rows], kind="stable")]
+    A, lo, hi = A[order].tocsr(), lo[order], hi[order]
+    R, start = A.shape[0], 0
+    while start < R:
+        window = min(R - start, max(1, chunk_entries // (tail.size + 1)))
+        span = np.maximum.accumulate(hi[start:start + window]) - lo[start] + 1
+        cost = np.arange(1, window + 1) * (np.maximum(span, 0) + tail.size)
+        stop = start + max(1, int(np.searchsorted(cost, chunk_entries, side="right")))
+        c0, c1 = int(lo[start]), int(hi[start:stop].max()) + 1
+        cols = np.r_[np.arange(c0, max(c1, c0)), tail] if c1 > 0 else tail
+        D = A[start:stop][:, cols].toarray()
+        out[np.ix_(cols, cols)] += D.T @ D
+        start = stop
+    return out

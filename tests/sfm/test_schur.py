@@ -1,0 +1,133 @@
+import numpy as np
+import pytest
+from scipy.linalg import sqrtm
+from scipy.sparse import random as sparse_random
+
+from sfm.bundle_adjustment import BAProblem, BundleAdjustmentOptions, bundle_adjust
+from sfm.geometry import invert_poses, so3_exp
+from sfm.inputs import prepare_tracks
+from sfm.scene import Camera
+from sfm.schur import SchurPreconditioner, _gram_chunked, block_inverse_sqrt, point_blocks
+from sfm.synthetic import make_synthetic_clip
+
+
+def _problem(loss="huber", refine_pp=False, fix_translations=False):
+    clip = make_synthetic_clip(0, num_frames=8, num_tracks=50, dynamic_fraction=0.0)
+    cfw = invert_poses(clip.world_from_cam)
+    ts = prepare_tracks(clip.tracks.astype(np.float64), clip.visible, clip.image_size,
+                        np.ones(50))
+    obs = ts.observations()
+    obs = obs.subset(np.bincount(obs.track, minlength=50)[obs.track] >= 2)
+    rng = np.random.default_rng(0)
+    obs.xy = obs.xy + rng.normal(0, 1.0, obs.xy.shape)
+    cam = Camera.centred(clip.width, clip.height, 1.02 * clip.K[0, 0])
+    prob = BAProblem(cfw[:, :3, :3], obs, np.arange(8), 0, np.unique(obs.track), cam, True,
+                     False,
+                     fix_translations, loss, 1.0, refine_principal_point=refine_pp,
+                     principal_point_prior=0.02 if refine_pp else 0.0)
+    x = prob.pack(cfw[:, :3, 3], clip.points_world[:, 0].astype(float), cam)
+    return prob, x, cfw[:, :3, 3]
+
+
+@pytest.mark.parametrize("refine_pp", [False, True])
+@pytest.mark.parametrize("fix_translations", [False, True])
+def test_change_of_variables_orthonormalises_the_jacobian(refine_pp, fix_translations):
+    prob, x, t = _problem(refine_pp=refine_pp, fix_translations=fix_translations)
+    J = prob.jacobian(x, t)
+    pre = SchurPreconditioner(J, prob.camera_columns(), prob.point_columns(), point_floor=0.0)
+    n = J.shape[1]
+    P = np.column_stack([pre.to_x(e) for e in np.eye(n)])
+    JP = J.toarray() @ P
+    s = np.linalg.svd(JP, compute_uv=False)
+    # every singular value one, except the free scale gauge (and none with fixed t)
+    assert np.abs(s[:n - 1] - 1.0).max() < 1e-6
+    gram = JP.T @ JP
+    nc = pre.nc
+    assert np.abs(gram[:nc, nc:]).max() < 1e-6  # cameras decoupled from points
+    # the operator is J P and its adjoint
+    op = pre.operator(J)
+    rng = np.random.default_rng(1)
+    v, u = rng.normal(size=n), rng.normal(size=J.shape[0])
+    assert np.allclose(op.matvec(v), JP @ v)
+    assert np.allclose(op.rmatvec(u), JP.T @ u)
+    assert np.allclose(op.matmat(np.c_[v, 2 * v]), JP @ np.c_[v, 2 * v])
+
+
+def test_columns_must_partition():
+    prob, x, t = _problem()
+    J = prob.jacobian(x, t)
+    with pytest.raises(ValueError, match="partition"):
+        SchurPreconditioner(J, prob.camera_columns()[1:], prob.point_columns())
+
+
+def test_point_blocks_and_block_inverse_sqrt():
+    rng = np.random.default_rng(2)
+    J = sparse_random(40, 12, density=0.5, random_state=3, format="csr")
+    H = (J.T @ J).toarray()
+    blocks = point_blocks(J, 4)
+    for j in range(4):
+        assert np.allclose(blocks[j], H[3 * j:3 * j + 3, 3 * j:3 * j + 3])
+    A = rng.normal(size=(5, 3, 3))
+    S = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(3)
+    inv_sqrt, inv = block_inverse_sqrt(S)
+    for k in range(5):
+        assert np.allclose(inv[k], np.linalg.inv(S[k]))
+        assert np.allclose(inv_sqrt[k], np.linalg.inv(sqrtm(S[k]).real))
+
+
+def test_chunked_gram_matches_dense():
+    # banded rows (a window of columns each) plus two dense tail columns
+    rng = np.random.default_rng(4)
+    R, n = 300, 40
+    A = np.zeros((R, n))
+    for r in range(R):
+        c = rng.integers(0, n - 8)
+        A[r, c:c + rng.integers(1, 6)] = rng.normal(size=1)
+        A[r, -2:] = rng.normal(size=2)
+    A[rng.permutation(R)[:10]] = 0.0  # empty rows
+    from scipy.sparse import csr_matrix
+    for budget in (50, 500, 10**6):
+        assert np.allclose(_gram_chunked(csr_matrix(A), budget), A.T @ A)
+
+
+def test_schur_and_block_jacobi_reach_the_same_cost():
+    clip = make_synthetic_clip(1, num_frames=10, num_tracks=80, dynamic_fraction=0.0)
+    cfw = invert_poses(clip.world_from_cam)
+    ts = prepare_tracks(clip.tracks.astype(np.float64), clip.visible, clip.image_size,
+                        np.ones(80))
+    obs = ts.observations()
+    rng = np.random.default_rng(5)
+    obs.xy = obs.xy + rng.normal(0, 0.5, obs.xy.shape)
+    R0 = so3_exp(rng.normal(0, 0.002, (10, 3))) @ cfw[:, :3, :3]
+    R0[0] = cfw[0, :3, :3]
+    t0 = cfw[:, :3, 3] + rng.normal(0, 0.01, (10, 3))
+    t0[0] = cfw[0, :3, 3]
+    X0 = clip.points_world[:, 0] + rng.normal(0, 0.02, (80, 3))
+    cam = Camera.centred(clip.width, clip.height, 1.03 * clip.K[0, 0])
+    costs = {}
+    for pc in ("schur", "block_jacobi"):
+        opts = BundleAdjustmentOptions(num_rounds=1, max_iterations=200, preconditioner=pc)
+        res = bundle_adjust(R0, t0, X0, cam, obs, 0, opts)
+        costs[pc] = res.final_cost
+        assert res.final_cost < 0.1 * res.initial_cost
+    assert costs["schur"] == pytest.approx(costs["block_jacobi"], rel=1e-6)
+    with pytest.raises(ValueError, match="preconditioner must be one of"):
+        bundle_adjust(R0, t0, X0, cam, obs, 0, BundleAdjustmentOptions(preconditioner="ilu"))
+
+
+def test_principal_point_std_matches_the_dense_covariance():
+    from sfm.bundle_adjustment import principal_point_std_px
+
+    prob, x, t = _problem(loss="linear", refine_pp=True)
+    R, t_all, X, fx, _ = prob.unpack(x, t)
+    cam = Camera(prob.camera.width, prob.camera.height, fx, fx, *prob.principal_point(x))
+    points = np.full((50, 3), np.nan)
+    points[prob.tracks] = X
+    opts = BundleAdjustmentOptions(loss="linear", refine_principal_point=True,
+                                   principal_point_prior=0.0)
+    std = principal_point_std_px(R, t_all, points, cam, prob.obs, 0, opts, 0.5)
+    ref = BAProblem(R, prob.obs, np.arange(8), 0, prob.tracks, cam, True, False, False,
+                    "linear", 1.0, refine_principal_point=True)
+    J = ref.jacobian(ref.pack(t_all, points, cam), t_all).toarray()
+    cov = 0.25 * np.linalg.pinv(J.T @ J)  # the scale gauge has no principal point part
+    assert np.allclose(std, np.sqrt(np.diag(cov)[-2:]), rtol=1e-4)
