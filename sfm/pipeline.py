@@ -392,6 +392,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
+    if registered.sum() < 2:
+        raise SfmError(f"only {int(registered.sum())} of {T} frames could be registered: the "
+                       "static tracks are too few or too inconsistent for a camera path")
     _check_not_collapsed(cam_from_world[registered], tri.points[tri.valid])
     stats["num_registered"] = int(registered.sum())
     stats["num_points"] = int(tri.valid.sum())
