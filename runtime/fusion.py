@@ -7,14 +7,17 @@ OpenCV camera axes, `world_from_cam` [T, 4, 4] camera-to-world, depth = z-depth.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
-__all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "fuse_static",
-           "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
+__all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edges",
+           "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
+
+Progress = Callable[[int], None]  # called with the number of frames just done
 
 
 @dataclass(frozen=True)
@@ -22,12 +25,31 @@ class FusionOptions:
     """Fusion settings; lengths are fractions of the median scene depth so that they
     work in whatever units the SfM reconstruction has."""
 
-    voxel_frac: float = 0.005  # TSDF voxel size / median depth
-    trunc_voxels: float = 4.0  # TSDF truncation, in voxels
+    voxel_frac: float = 0.01  # TSDF voxel size / median depth (benchmarks/fusion.py)
+    trunc_voxels: float = 8.0  # TSDF truncation, in voxels (8 % of the median depth)
     max_depth_frac: float = 4.0  # ignore depth beyond this x median depth
     outlier_neighbours: int = 16
     outlier_std_ratio: float = 2.5
     dynamic_stride_px: int = 2  # sample every n-th pixel of dynamic regions
+    edge_rel: float = 0.1  # drop pixels whose depth jumps by more than this x depth to a
+    #                        neighbour (flying pixels at depth discontinuities); 0: keep all
+    mask_radius_px: float | None = None  # dynamic-mask radius in work pixels; None: the
+    #                                      saved one (3 track spacings)
+    mask_depth_rel: float = 0.2  # dynamic masks follow depth edges: this relative depth
+    #                              difference counts as one mask radius; 0: image only
+    dynamic: bool = True  # add the per-frame points of the dynamic regions
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_frac", "trunc_voxels", "max_depth_frac", "outlier_std_ratio"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.dynamic_stride_px < 1 or self.outlier_neighbours < 1:
+            raise ValueError("dynamic_stride_px and outlier_neighbours must be at least 1")
+        if self.edge_rel < 0 or self.mask_depth_rel < 0:
+            raise ValueError("edge_rel and mask_depth_rel must be >= 0 (0 = off), got "
+                             f"{self.edge_rel} and {self.mask_depth_rel}")
+        if self.mask_radius_px is not None and not self.mask_radius_px > 0:
+            raise ValueError(f"mask_radius_px must be positive, got {self.mask_radius_px}")
 
 
 def align_depth_scale_shift(depth: np.ndarray, target_z: np.ndarray,
@@ -84,13 +106,34 @@ def backproject(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
     return world, np.stack([xs, ys], axis=1)
 
 
+def depth_edges(depth: np.ndarray, rel_threshold: float) -> np.ndarray:
+    """[H, W] bool: pixels of depth [H, W] whose depth differs from one of its 8 neighbours
+    by more than rel_threshold x its own depth (either side of a discontinuity; NaN and
+    non-positive neighbours count as a jump)."""
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float64)
+    padded = np.pad(d, 1, mode="edge")
+    h, w = d.shape
+    jump = np.zeros((h, w), bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            nb = padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            with np.errstate(invalid="ignore"):
+                jump |= ~(np.abs(nb - d) <= rel_threshold * d)
+    return jump & np.isfinite(d)
+
+
 def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray,
                 K: np.ndarray, world_from_cam: np.ndarray,
-                options: FusionOptions = FusionOptions()) -> tuple[np.ndarray, np.ndarray]:
+                options: FusionOptions = FusionOptions(),
+                progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
     """TSDF fusion of the static depth: points [M, 3] and colours [M, 3] in [0, 1].
 
     frames [T, H, W, 3] uint8 RGB, depths [T, H, W] aligned z-depth (NaN or 0 = none),
     static_masks [T, H, W] bool, world_from_cam [T, 4, 4] (NaN rows are skipped).
+    Pixels at depth discontinuities (`depth_edges`, options.edge_rel) are left out.
+    progress(1) is called after each frame.
     """
     t, h, w = depths.shape
     valid_depth = depths[np.isfinite(depths) & (depths > 0)]
@@ -103,9 +146,14 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
     intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     for i in range(t):
+        if progress is not None:
+            progress(1)
         if not np.all(np.isfinite(world_from_cam[i])):
             continue
-        depth = np.where(static_masks[i] & np.isfinite(depths[i]), depths[i], 0.0)
+        keep = static_masks[i] & np.isfinite(depths[i])
+        if options.edge_rel > 0:
+            keep &= ~depth_edges(depths[i], options.edge_rel)
+        depth = np.where(keep, depths[i], 0.0)
         rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
             o3d.geometry.Image(np.ascontiguousarray(frames[i])),
             o3d.geometry.Image(depth.astype(np.float32)), depth_scale=1.0,
@@ -131,15 +179,22 @@ def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,
 
 def dynamic_points(frames: np.ndarray, depths: np.ndarray, dynamic_masks: np.ndarray,
                    K: np.ndarray, world_from_cam: np.ndarray,
-                   options: FusionOptions = FusionOptions()
+                   options: FusionOptions = FusionOptions(),
+                   progress: Progress | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame points of the dynamic regions: points [M, 3], colours [M, 3] in [0, 1]
-    and the frame index [M] of each, so a viewer can play them back."""
+    and the frame index [M] of each, so a viewer can play them back. Pixels at depth
+    discontinuities (options.edge_rel) are left out; progress(1) after each frame."""
     all_points, all_colors, all_frames = [], [], []
     for i in range(len(depths)):
+        if progress is not None:
+            progress(1)
         if not np.all(np.isfinite(world_from_cam[i])) or not dynamic_masks[i].any():
             continue
-        pts, pix = backproject(depths[i], K, world_from_cam[i], dynamic_masks[i],
+        mask = dynamic_masks[i]
+        if options.edge_rel > 0:
+            mask = mask & ~depth_edges(depths[i], options.edge_rel)
+        pts, pix = backproject(depths[i], K, world_from_cam[i], mask,
                                options.dynamic_stride_px)
         all_points.append(pts)
         all_colors.append(frames[i][pix[:, 1], pix[:, 0]] / 255.0)
@@ -149,25 +204,74 @@ def dynamic_points(frames: np.ndarray, depths: np.ndarray, dynamic_masks: np.nda
     return np.concatenate(all_points), np.concatenate(all_colors), np.concatenate(all_frames)
 
 
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
+              "uint": "<u4", "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1",
+              "int16": "<i2", "uint16": "<u2", "int32": "<i4", "uint32": "<u4",
+              "float32": "<f4", "float64": "<f8"}
+
+
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray,
               frame_index: np.ndarray | None = None) -> None:
-    """Binary PLY with positions, float RGB in [0, 1] and an optional int frame_index."""
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
-    cloud.point["colors"] = o3d.core.Tensor(np.asarray(colors, np.float32))
+    """Binary little-endian PLY: float x y z, uchar red green blue (colors [M, 3] in
+    [0, 1]) and an optional int frame_index [M]; an empty cloud gives a valid empty file."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    colors = np.asarray(colors, np.float64).reshape(-1, 3)
+    if len(colors) != len(points):
+        raise ValueError(f"{len(points)} points but {len(colors)} colours")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+              ("blue", "u1")]
     if frame_index is not None:
-        cloud.point["frame_index"] = o3d.core.Tensor(
-            np.asarray(frame_index, np.int32).reshape(-1, 1))
-    if not o3d.t.io.write_point_cloud(str(path), cloud):
-        raise OSError(f"could not write {path}")
+        frame_index = np.asarray(frame_index).reshape(-1)
+        if len(frame_index) != len(points):
+            raise ValueError(f"{len(points)} points but {len(frame_index)} frame indices")
+        fields.append(("frame_index", "<i4"))
+    data = np.empty(len(points), dtype=fields)
+    for k, name in enumerate("xyz"):
+        data[name] = points[:, k]
+    rgb = np.clip(np.round(colors * 255), 0, 255).astype(np.uint8)
+    for k, name in enumerate(("red", "green", "blue")):
+        data[name] = rgb[:, k]
+    if frame_index is not None:
+        data["frame_index"] = frame_index
+    names = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+    header = ["ply", "format binary_little_endian 1.0", "comment written by datap",
+              f"element vertex {len(points)}",
+              *(f"property {names[t]} {n}" for n, t in fields), "end_header"]
+    try:
+        with open(path, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(data.tobytes())
+    except OSError as err:
+        raise OSError(f"could not write {path}: {err.strerror}") from err
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
-    """Attributes of a PLY written by write_ply: positions, colors, and frame_index."""
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    out = {"positions": cloud.point.positions.numpy()}
-    for name in ("colors", "frame_index"):
-        if name in cloud.point:
-            out[name] = cloud.point[name].numpy()
-    if "frame_index" in out:
-        out["frame_index"] = out["frame_index"].reshape(-1)
+    """Attributes of a binary little-endian vertex PLY (as write_ply writes): positions
+    [M, 3], colors [M, 3] in [0, 1] and frame_index [M] when present."""
+    raw = Path(path).read_bytes()
+    end = raw.find(b"end_header\n")
+    if not raw.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path}: not a PLY file")
+    lines = raw[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in lines:
+        raise ValueError(f"{path}: only binary little-endian PLY is supported")
+    count, fields, in_vertex = 0, [], False
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            in_vertex = words[1] == "vertex"
+            if in_vertex:
+                count = int(words[2])
+        elif words[:1] == ["property"] and in_vertex:
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                raise ValueError(f"{path}: unsupported property {line!r}")
+            fields.append((words[2], _PLY_TYPES[words[1]]))
+    data = np.frombuffer(raw, dtype=fields, count=count, offset=end + len("end_header\n"))
+    out = {"positions": np.stack([data[n] for n in "xyz"], axis=1).astype(np.float64)}
+    names = set(data.dtype.names or ())
+    if {"red", "green", "blue"} <= names:
+        rgb = np.stack([data[n] for n in ("red", "green", "blue")], axis=1).astype(np.float64)
+        out["colors"] = rgb / 255.0 if data.dtype["red"].kind in "ui" else rgb
+    if "frame_index" in names:
+        out["frame_index"] = data["frame_index"].astype(np.int32)
     return out

@@ -30,9 +30,8 @@ import sfm
 
 from .fusion import FusionOptions
 from .lk_backend import LkTracker
-from .queries import QueryGrid
 from .results import Result
-from .scene_fusion import align_frame_depths, dynamic_masks, fuse_scene
+from .scene_fusion import FusionInputs, fuse_inputs, mask_radius_for
 from .sessions import ModelsMissingError, OnnxTracker
 from .streaming import StreamOptions, track_stream
 from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
@@ -260,7 +259,8 @@ class Pipeline:
         work_K = _scale_camera(intrinsics, read_size, work_size)
         if opts.fuse and depth_maps is not None and rec.status == "ok":
             points, colors, frame_index, aligned = self._fuse(
-                work, depth_maps, tracks_work, stream, is_dynamic, rec, work_K, work_size, info)
+                work, depth_maps, tracks_work, stream, is_dynamic, rec, work_K, input_size,
+                work_size, info)
         elif rec.status == "ok":  # no depth: the cloud is the triangulated static tracks
             ok = rec.point_inlier
             points = rec.points[ok]
@@ -278,7 +278,8 @@ class Pipeline:
                       message=rec.message, tracks=tracks, visible=stream.visible,
                       dynamic=dyn_prob.astype(np.float32), is_dynamic=is_dynamic,
                       query_frame=stream.query_frame, points=points, colors=colors,
-                      frame_index=frame_index, sfm_points=rec.points, timings_s=timings,
+                      frame_index=frame_index, sfm_points=rec.points,
+                      sfm_point_inlier=rec.point_inlier, timings_s=timings,
                       info=info, preview_frame=preview[0] if preview else None,
                       work_frames=work, work_K=work_K, depth_maps=depth_maps,
                       aligned_depth=aligned)
@@ -348,13 +349,16 @@ class Pipeline:
 
     def _fuse(self, work: np.ndarray, depth_maps: np.ndarray, tracks_work: np.ndarray, stream,
               is_dynamic: np.ndarray, rec: sfm.Reconstruction, K: np.ndarray,
-              work_size: tuple[int, int], info: dict):
+              input_size: tuple[int, int], work_size: tuple[int, int], info: dict):
         """Aligned depth fused into (points [M, 3], colours [M, 3], frame index [M]), and
         the aligned depth [T, h, w]."""
-        aligned, fit = align_frame_depths(depth_maps, tracks_work, stream.visible, rec.points,
-                                          rec.point_inlier & ~is_dynamic, rec.cam_from_world)
+        radius = mask_radius_for(stream.visible, work_size)
+        info["mask_radius_px"] = radius
+        inputs = FusionInputs(frames=work, depth=depth_maps, K=K, world_from_cam=rec.world_from_cam,
+                              registered=rec.registered, tracks=tracks_work,
+                              visible=stream.visible, is_dynamic=is_dynamic,
+                              sfm_points=rec.points, point_ok=rec.point_inlier,
+                              image_size=input_size, mask_radius_px=radius)
+        cloud, aligned, fit = fuse_inputs(inputs, self.options.fusion)
         info["depth_aligned_frames"] = int(np.isfinite(fit[:, 0]).sum())
-        radius = 2.0 * QueryGrid.for_tracks(work_size, self.options.num_tracks).cell_px
-        masks = dynamic_masks(tracks_work, stream.visible, is_dynamic, work_size, radius)
-        cloud = fuse_scene(work, aligned, masks, K, rec.world_from_cam, self.options.fusion)
         return (*cloud.combined(), aligned)

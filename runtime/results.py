@@ -54,6 +54,7 @@ class Result:
     colors: np.ndarray
     frame_index: np.ndarray
     sfm_points: np.ndarray  # [N, 3] triangulated static tracks (NaN where none)
+    sfm_point_inlier: np.ndarray  # [N] bool, the points SfM trusts
     timings_s: dict[str, float] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     preview_frame: np.ndarray | None = None  # [H, W, 3] uint8 RGB, the middle frame

@@ -2,22 +2,52 @@
 frame, the static part fused into one cloud, the dynamic part kept per frame.
 
 Works at the "work" resolution the depth maps are stored at (the tracker's input size);
-K is the camera scaled to it. Conventions: pixels x right / y down, pixel centres on
+K is the camera scaled to it. `save_fusion_inputs` writes what fusing again needs into a
+run's output folder (`python -m runtime.fuse` reads it back):
+
+- fusion_inputs.npz: frames [T, h, w, 3] uint8 RGB (work resolution), depth [T, h, w]
+  float16 relative depth (larger = farther; one unknown scale and shift per frame), K
+  [3, 3] at work resolution, world_from_cam [T, 4, 4] (NaN rows: not registered),
+  registered [T], tracks [N, T, 2] float32 in WORK pixels, visible [N, T], is_dynamic
+  [N], sfm_points [N, 3] (NaN where none), point_ok [N] (points to align depth to),
+  work_size (w, h), image_size (W, H) of the input, mask_radius_px (dynamic-mask radius);
+- depth/000000.npy ...: per-frame aligned depth [h, w] float32 in SfM units, NaN where the
+  frame could not be aligned (z-depth along the camera axis, camera K above).
+
+Conventions: pixels x right / y down, pixel centres on
 integers, OpenCV camera axes, `world_from_cam` camera-to-world, depth = z-depth.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .dense_labels import dynamic_mask
-from .fusion import FusionOptions, align_depth_scale_shift, clean_cloud, dynamic_points, fuse_static
+from .fusion import (
+    FusionOptions,
+    Progress,
+    align_depth_scale_shift,
+    clean_cloud,
+    dynamic_points,
+    fuse_static,
+)
 
-__all__ = ["SceneCloud", "align_frame_depths", "dynamic_masks", "fuse_scene"]
+__all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
+           "DEPTH_DIR", "align_frame_depths", "dynamic_masks", "fuse_scene", "fuse_inputs",
+           "mask_radius_for", "save_fusion_inputs", "load_fusion_inputs", "save_depth_maps"]
 
 MIN_ALIGN_POINTS = 8  # static points a frame needs for its scale and shift
+FUSION_INPUTS_FILE = "fusion_inputs.npz"
+DEPTH_DIR = "depth"
+MASK_RADIUS_SPACINGS = 3.0  # dynamic-mask radius, in track spacings (benchmarks/fusion.py)
+
+
+class FusionInputsMissing(FileNotFoundError):
+    """The output folder has no fusion inputs (the run was not saved with --save-depth)."""
 
 
 @dataclass
@@ -84,32 +114,173 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
 
 
 def dynamic_masks(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
-                  image_size: tuple[int, int], radius_px: float) -> np.ndarray:
+                  image_size: tuple[int, int], radius_px: float,
+                  depths: np.ndarray | None = None, depth_rel: float = 0.05) -> np.ndarray:
     """[T, h, w] bool dynamic regions from labelled tracks ([N, T, 2] in work pixels,
-    visible [N, T], is_dynamic [N] bool), see `runtime.dense_labels.dynamic_mask`."""
+    visible [N, T], is_dynamic [N] bool), see `runtime.dense_labels.dynamic_mask`;
+    depths [T, h, w] (optional): labels then follow depth edges (depth_rel)."""
     T = tracks.shape[1]
     return np.stack([dynamic_mask(tracks[visible[:, t], t], is_dynamic[visible[:, t]],
-                                  image_size, radius_px) for t in range(T)])
+                                  image_size, radius_px,
+                                  None if depths is None or not np.isfinite(depths[t]).any()
+                                  else depths[t], depth_rel) for t in range(T)])
+
+
+def mask_radius_for(visible: np.ndarray, work_size: tuple[int, int]) -> float:
+    """Dynamic-mask radius in work pixels: MASK_RADIUS_SPACINGS x the mean spacing of the
+    tracks visible per frame (visible [N, T]; work_size (w, h))."""
+    per_frame = max(float(np.mean(np.sum(visible, axis=0))), 1.0)
+    w, h = work_size
+    return MASK_RADIUS_SPACINGS * max(float(np.sqrt(w * h / per_frame)), 2.0)
 
 
 def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.ndarray,
                K: np.ndarray, world_from_cam: np.ndarray,
-               options: FusionOptions | None = None) -> SceneCloud:
+               options: FusionOptions | None = None,
+               progress: Progress | None = None) -> SceneCloud:
     """Static TSDF cloud plus per-frame dynamic points of a reconstructed clip.
 
     frames [T, h, w, 3] uint8 RGB; aligned_depths [T, h, w] (NaN = none); dyn_masks
     [T, h, w] bool; K [3, 3] at the work resolution; world_from_cam [T, 4, 4].
+    progress(n) after each frame of each pass (2 T in all with dynamic points, else T).
     """
     options = options or FusionOptions()
     usable = np.isfinite(aligned_depths)
     static_pts, static_col = fuse_static(frames, np.where(usable, aligned_depths, 0.0),
-                                         ~dyn_masks & usable, K, world_from_cam, options)
+                                         ~dyn_masks & usable, K, world_from_cam, options,
+                                         progress)
     finite = aligned_depths[usable]
     if len(static_pts) and finite.size:
         voxel = options.voxel_frac * float(np.median(finite))
         static_pts, static_col = clean_cloud(static_pts, static_col, voxel, options)
-    dyn_pts, dyn_col, dyn_frame = dynamic_points(frames, np.where(usable, aligned_depths, 0.0),
-                                                 dyn_masks & usable, K, world_from_cam,
-                                                 options)
+    if options.dynamic:
+        dyn_pts, dyn_col, dyn_frame = dynamic_points(
+            frames, np.where(usable, aligned_depths, 0.0), dyn_masks & usable, K,
+            world_from_cam, options, progress)
+    else:
+        dyn_pts, dyn_col, dyn_frame = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int32)
     return SceneCloud(np.asarray(static_pts, np.float64), np.asarray(static_col, np.float64),
                       dyn_pts, dyn_col, dyn_frame)
+
+
+@dataclass
+class FusionInputs:
+    """What fusion needs, at work resolution (see the module docstring for the shapes)."""
+
+    frames: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    world_from_cam: np.ndarray
+    registered: np.ndarray
+    tracks: np.ndarray
+    visible: np.ndarray
+    is_dynamic: np.ndarray
+    sfm_points: np.ndarray
+    point_ok: np.ndarray
+    image_size: tuple[int, int]
+    mask_radius_px: float
+
+    @property
+    def work_size(self) -> tuple[int, int]:
+        """(w, h) of the work frames."""
+        return int(self.frames.shape[2]), int(self.frames.shape[1])
+
+
+def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
+                progress: Progress | None = None
+                ) -> tuple[SceneCloud, np.ndarray, np.ndarray]:
+    """Align, mask and fuse: (cloud, aligned depth [T, h, w], per-frame fit [T, 3] of
+    `align_frame_depths`). options.mask_radius_px overrides the saved radius."""
+    options = options or FusionOptions()
+    cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
+    ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
+    cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
+    aligned, fit = align_frame_depths(inputs.depth.astype(np.float32), inputs.tracks,
+                                      inputs.visible, inputs.sfm_points,
+                                      inputs.point_ok & ~inputs.is_dynamic, cam_from_world)
+    radius = options.mask_radius_px or inputs.mask_radius_px
+    masks = dynamic_masks(inputs.tracks, inputs.visible, inputs.is_dynamic, inputs.work_size,
+                          radius, aligned if options.mask_depth_rel > 0 else None,
+                          options.mask_depth_rel or 1.0)
+    world_from_cam = np.where(ok[:, None, None], inputs.world_from_cam, np.nan)
+    cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
+                       progress)
+    return cloud, aligned, fit
+
+
+def save_depth_maps(out_dir: str | Path, aligned: np.ndarray) -> Path:
+    """Write aligned depth [T, h, w] as out_dir/depth/000000.npy ... (float32, NaN = none),
+    each file through a temporary name and a rename; returns the depth folder."""
+    folder = Path(out_dir) / DEPTH_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    for t, frame in enumerate(aligned):
+        tmp = folder / f".{t:06d}.tmp.npy"
+        np.save(tmp, np.asarray(frame, np.float32))
+        os.replace(tmp, folder / f"{t:06d}.npy")
+    for stale in folder.glob("*.npy"):  # frames of an earlier, longer run
+        if stale.stem.isdigit() and int(stale.stem) >= len(aligned):
+            stale.unlink()
+    return folder
+
+
+def save_fusion_inputs(result, out_dir: str | Path) -> None:
+    """Write fusion_inputs.npz and depth/*.npy of a `runtime.results.Result` (see the
+    module docstring) into out_dir; nothing is written when the result holds no depth."""
+    from .windows import image_to_model
+
+    out_dir = Path(out_dir)
+    if result.depth_maps is None or result.work_frames is None or result.work_K is None:
+        return
+    frames = np.asarray(result.work_frames, np.uint8)
+    work_size = (int(frames.shape[2]), int(frames.shape[1]))
+    image_size = tuple(int(v) for v in result.image_size)
+    tracks = image_to_model(result.tracks, image_size, work_size).astype(np.float32)
+    sfm_points = np.asarray(result.sfm_points, np.float64)
+    point_ok = getattr(result, "sfm_point_inlier", None)
+    if point_ok is None:
+        point_ok = np.all(np.isfinite(sfm_points), axis=1)
+    radius = result.info.get("mask_radius_px") if isinstance(result.info, dict) else None
+    if radius is None:
+        radius = mask_radius_for(result.visible, work_size)
+    np.savez_compressed(
+        out_dir / FUSION_INPUTS_FILE, format=np.int32(1), frames=frames,
+        depth=np.asarray(result.depth_maps, np.float16), K=np.asarray(result.work_K, np.float64),
+        world_from_cam=np.asarray(result.world_from_cam, np.float64),
+        registered=np.asarray(result.registered, bool), tracks=tracks,
+        visible=np.asarray(result.visible, bool), is_dynamic=np.asarray(result.is_dynamic, bool),
+        sfm_points=sfm_points, point_ok=np.asarray(point_ok, bool),
+        work_size=np.array(work_size), image_size=np.array(image_size),
+        mask_radius_px=np.float64(radius))
+    if result.aligned_depth is not None:
+        save_depth_maps(out_dir, result.aligned_depth)
+
+
+def load_fusion_inputs(out_dir: str | Path) -> FusionInputs:
+    """Read what `save_fusion_inputs` wrote; FusionInputsMissing when it is not there,
+    ValueError when the file is not a fusion-inputs file."""
+    path = Path(out_dir) / FUSION_INPUTS_FILE
+    if not path.is_file():
+        raise FusionInputsMissing(f"{out_dir}: no {FUSION_INPUTS_FILE}; run datap-run with "
+                                  "--save-depth")
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: not readable ({err})") from err
+    needed = ("frames", "depth", "K", "world_from_cam", "registered", "tracks", "visible",
+              "is_dynamic", "sfm_points", "point_ok", "image_size", "mask_radius_px")
+    missing = [k for k in needed if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)}")
+    T = data["frames"].shape[0]
+    if data["depth"].shape != data["frames"].shape[:3] or data["tracks"].shape[1:] != (T, 2):
+        raise ValueError(f"{path}: frames {data['frames'].shape}, depth {data['depth'].shape} "
+                         f"and tracks {data['tracks'].shape} do not fit together")
+    return FusionInputs(
+        frames=data["frames"], depth=data["depth"].astype(np.float32), K=data["K"],
+        world_from_cam=data["world_from_cam"], registered=data["registered"].astype(bool),
+        tracks=data["tracks"].astype(np.float64), visible=data["visible"].astype(bool),
+        is_dynamic=data["is_dynamic"].astype(bool), sfm_points=data["sfm_points"],
+        point_ok=data["point_ok"].astype(bool),
+        image_size=tuple(int(v) for v in data["image_size"]),
+        mask_radius_px=float(data["mask_radius_px"]))

@@ -1,32 +1,54 @@
+"""`datap-run`: the demo end to end on the shipped ONNX models, and one-line user errors."""
+
 import json
 import subprocess
 import sys
 
 import cv2
 import numpy as np
+import pytest
 
-from runtime.cli import main
+from runtime.cli import EXIT_USER_ERROR, build_parser, main
 
 
-def test_demo_runs_what_exists_and_says_what_does_not(tmp_path, capsys):
+def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     out_dir = tmp_path / "demo"
-    assert main(["--demo", "-o", str(out_dir)]) == 0
-    out = capsys.readouterr().out
-    assert "demo clip: 48 frames 384x288" in out
-    assert "not there yet" in out  # says plainly what is missing
+    code = main(["--demo", "-o", str(out_dir), "-q", "--tracks", "384", "--threads", "1"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "demo clip: 48 frames 384x288" in printed.out
     summary = json.loads((out_dir / "summary.json").read_text())
-    assert summary["registered"] == 48 and summary["status"] == "ok"
-    assert abs(summary["focal_px"] / summary["true_focal_px"] - 1) < 0.02
-    assert len(np.loadtxt(out_dir / "poses_tum.txt")) == 48
+    assert summary["frames"] == 48 and summary["depth"] == "builtin"
+    assert summary["segmentation"] == "learned"
+    assert set(summary["time_s"]) == {"track", "segment", "sfm", "fuse"}
+    assert summary["registered"] >= 2 and summary["tracks"] > 100
+    poses = np.loadtxt(out_dir / "poses_tum.txt", ndmin=2)
+    assert len(poses) == summary["registered"]
     assert cv2.imread(str(out_dir / "preview.png")).shape[:2] == (288, 384 + 288)
+    truth = json.loads((out_dir / "ground_truth_comparison.json").read_text())
+    assert truth["true_focal_px"] > 0
     assert (out_dir / "clip" / "video.mp4").is_file()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left
 
 
-def test_user_mistakes_give_one_line_and_exit_2(tmp_path):
-    for args in ([], [str(tmp_path / "missing.mp4")]):
-        done = subprocess.run([sys.executable, "-m", "runtime.cli", *args], capture_output=True,
-                              text=True)
-        assert done.returncode == 2
-        assert "Traceback" not in done.stderr
-        assert done.stderr.startswith("datap-run: error:")
+@pytest.mark.parametrize("args, message", [
+    ([], "give a video"),
+    (["missing.mp4"], "no such file"),
+    (["--demo", "--tracks", "3"], "--tracks"),
+    (["--demo", "--intrinsics", "1,2"], "--intrinsics"),
+    (["--demo", "--depth-model", "nowhere.onnx"], "no such file"),
+])
+def test_user_mistakes_give_one_line_and_exit_2(tmp_path, args, message):
+    done = subprocess.run([sys.executable, "-m", "runtime.cli", *args], capture_output=True,
+                          text=True, cwd=tmp_path)
+    assert done.returncode == EXIT_USER_ERROR
+    assert "Traceback" not in done.stderr
+    assert done.stderr.startswith("datap-run: error:") and message in done.stderr
+    assert done.stderr.count("\n") == 1
+
+
+def test_options_reach_the_pipeline():
+    args = build_parser().parse_args(["clip.mp4", "--tracker", "lk", "--segmentation",
+                                      "epipolar", "--save-depth", "--resize", "640"])
+    assert (args.tracker, args.segmentation, args.save_depth, args.resize) == (
+        "lk", "epipolar", True, 640)

@@ -8,6 +8,7 @@ from runtime.fusion import (
     align_depth_scale_shift,
     backproject,
     clean_cloud,
+    depth_edges,
     dynamic_points,
     fuse_static,
     read_ply,
@@ -84,3 +85,31 @@ def test_ply_round_trip_keeps_frame_index(tmp_path):
     np.testing.assert_array_equal(back["frame_index"], np.arange(20))
     write_ply(tmp_path / "s.ply", pts, cols)
     assert "frame_index" not in read_ply(tmp_path / "s.ply")
+    np.testing.assert_allclose(read_ply(tmp_path / "s.ply")["colors"], cols, atol=1 / 255)
+    write_ply(tmp_path / "e.ply", np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    empty = read_ply(tmp_path / "e.ply")  # a scene without movers: a valid empty file
+    assert empty["positions"].shape == (0, 3) and empty["frame_index"].shape == (0,)
+    import open3d as o3d
+
+    assert len(o3d.io.read_point_cloud(str(tmp_path / "d.ply")).points) == 20  # viewers
+    with pytest.raises(ValueError, match="colours"):
+        write_ply(tmp_path / "x.ply", pts, cols[:3])
+
+
+def test_depth_edges_mark_both_sides_of_a_jump_only():
+    depth = np.ones((6, 8))
+    depth[:, 4:] = 2.0
+    depth[0, 0] = np.nan
+    edges = depth_edges(depth, 0.1)
+    assert edges[:, 3].all() and edges[:, 4].all()
+    assert not edges[:, [2, 6]].any() and not edges[0, 0]  # NaN pixel itself is not kept
+    assert edges[1, 0] and edges[0, 1]  # next to a hole
+    ramp = np.tile(np.linspace(1, 1.2, 8), (6, 1))  # a slanted plane: 3 % per pixel
+    assert not depth_edges(ramp, 0.1).any() and depth_edges(ramp, 0.01).any()
+
+
+def test_fusion_options_are_checked():
+    with pytest.raises(ValueError, match="voxel_frac"):
+        FusionOptions(voxel_frac=0)
+    with pytest.raises(ValueError, match="edge_rel"):
+        FusionOptions(edge_rel=-1)

@@ -1,0 +1,129 @@
+"""Scene fusion: per-frame alignment onto SfM points, masks from tracks, fusion inputs I/O."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import synth
+from runtime.fusion import FusionOptions, backproject
+from runtime.results import Result
+from runtime.scene_fusion import (
+    FUSION_INPUTS_FILE,
+    FusionInputs,
+    FusionInputsMissing,
+    align_frame_depths,
+    dynamic_masks,
+    fuse_inputs,
+    load_fusion_inputs,
+    mask_radius_for,
+    save_fusion_inputs,
+)
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return synth.generate_clip(1_000_000_002, num_frames=8, image_size=(128, 96),
+                               num_tracks=400, difficulty="many_movers", photometric=False)
+
+
+def _affine(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth with a known scale and shift per frame, and those (scale, shift) [T, 2]."""
+    T = len(depth)
+    ab = np.column_stack([np.linspace(0.5, 2.0, T), np.linspace(-0.3, 0.4, T)])
+    return (depth - ab[:, 1, None, None]) / ab[:, 0, None, None], ab
+
+
+def _inputs(clip, depth: np.ndarray) -> FusionInputs:
+    static = ~clip.dynamic
+    points = np.where(static[:, None], clip.points_world[:, 0], np.nan)
+    return FusionInputs(frames=clip.frames, depth=depth, K=clip.K,
+                        world_from_cam=clip.world_from_cam,
+                        registered=np.ones(clip.num_frames, bool),
+                        tracks=clip.tracks.astype(np.float64), visible=clip.visible,
+                        is_dynamic=clip.dynamic, sfm_points=points, point_ok=static,
+                        image_size=clip.image_size,
+                        mask_radius_px=mask_radius_for(clip.visible, clip.image_size))
+
+
+def test_alignment_undoes_a_per_frame_scale_and_shift(clip):
+    rel, ab = _affine(clip.depth)
+    inputs = _inputs(clip, rel)
+    cam_from_world = np.linalg.inv(clip.world_from_cam)
+    cam_from_world[2] = np.nan  # an unregistered frame stays unaligned
+    aligned, fit = align_frame_depths(rel, inputs.tracks, clip.visible, inputs.sfm_points,
+                                      inputs.point_ok, cam_from_world)
+    assert np.isnan(aligned[2]).all() and np.isnan(fit[2]).all()
+    good = [t for t in range(clip.num_frames) if t != 2]
+    median = float(np.median(clip.depth))
+    np.testing.assert_allclose(fit[good, 0], ab[good, 0], rtol=0.02)
+    np.testing.assert_allclose(fit[good, 1], ab[good, 1], atol=0.01 * median)
+    err = np.abs(aligned[good] - clip.depth[good]) / clip.depth[good]
+    assert np.nanmedian(err) < 0.01
+
+
+def test_masks_from_tracks_cover_the_movers(clip):
+    radius = mask_radius_for(clip.visible, clip.image_size)
+    assert 2 < radius < 40
+    masks = dynamic_masks(clip.tracks, clip.visible, clip.dynamic, clip.image_size, radius)
+    assert masks.shape == clip.masks.shape
+    inter = (masks & clip.masks).sum()
+    assert inter / clip.masks.sum() > 0.5  # most mover pixels found
+    assert (masks & ~clip.masks).sum() < 0.05 * (~clip.masks).sum()  # little static lost
+
+
+def test_fused_scene_lies_on_the_true_surfaces(clip):
+    rel, _ = _affine(clip.depth)
+    cloud, aligned, fit = fuse_inputs(_inputs(clip, rel),
+                                      FusionOptions(dynamic_stride_px=1, voxel_frac=0.01))
+    median = float(np.median(clip.depth))
+    surface = np.concatenate([backproject(clip.depth[t], clip.K, clip.world_from_cam[t],
+                                          ~clip.masks[t])[0] for t in range(clip.num_frames)])
+    assert len(cloud.static_points) > 1000
+    assert np.median(cKDTree(surface).query(cloud.static_points)[0]) < 0.01 * median
+    assert len(cloud.dynamic_points) > 0
+    for t in np.unique(cloud.dynamic_frame)[:3]:
+        mover = backproject(clip.depth[t], clip.K, clip.world_from_cam[t], clip.masks[t])[0]
+        d = cKDTree(mover).query(cloud.dynamic_points[cloud.dynamic_frame == t])[0]
+        assert np.median(d) < 0.02 * median
+    static_only, _, _ = fuse_inputs(_inputs(clip, rel),
+                                    FusionOptions(dynamic=False, voxel_frac=0.03))
+    assert len(static_only.dynamic_points) == 0 and len(static_only.static_points) > 300
+
+
+def _result(clip, rel: np.ndarray) -> Result:
+    scale = 2.0  # input pixels = 2 x work pixels
+    tracks = (clip.tracks + 0.5) * scale - 0.5
+    T, N = clip.num_frames, clip.tracks.shape[0]
+    points = np.where(~clip.dynamic[:, None], clip.points_world[:, 0], np.nan)
+    return Result(image_size=(2 * clip.width, 2 * clip.height), fps=24.0,
+                  world_from_cam=clip.world_from_cam, registered=np.ones(T, bool),
+                  intrinsics=(1.0, 1.0, 1.0, 1.0), status="ok", message="",
+                  tracks=tracks, visible=clip.visible, dynamic=clip.dynamic.astype(np.float32),
+                  is_dynamic=clip.dynamic, query_frame=np.zeros(N, np.int64),
+                  points=np.zeros((0, 3)), colors=np.zeros((0, 3)),
+                  frame_index=np.zeros(0, np.int32), sfm_points=points,
+                  work_frames=clip.frames, work_K=clip.K, depth_maps=rel,
+                  aligned_depth=clip.depth)
+
+
+def test_fusion_inputs_round_trip(clip, tmp_path):
+    rel, _ = _affine(clip.depth)
+    save_fusion_inputs(_result(clip, rel), tmp_path)
+    back = load_fusion_inputs(tmp_path)
+    np.testing.assert_allclose(back.tracks, clip.tracks, atol=1e-4)  # back in work pixels
+    np.testing.assert_allclose(back.depth, rel, rtol=2e-3)  # float16
+    np.testing.assert_array_equal(back.frames, clip.frames)
+    assert back.image_size == (2 * clip.width, 2 * clip.height)
+    assert back.work_size == clip.image_size
+    np.testing.assert_array_equal(back.point_ok, ~clip.dynamic)
+    depth0 = np.load(tmp_path / "depth" / "000000.npy")
+    np.testing.assert_allclose(depth0, clip.depth[0])
+    assert len(list((tmp_path / "depth").glob("*.npy"))) == clip.num_frames
+
+
+def test_missing_or_broken_inputs_give_clear_errors(tmp_path):
+    with pytest.raises(FusionInputsMissing, match="--save-depth"):
+        load_fusion_inputs(tmp_path)
+    np.savez(tmp_path / FUSION_INPUTS_FILE, frames=np.zeros((2, 4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="missing"):
+        load_fusion_inputs(tmp_path)
