@@ -159,9 +159,12 @@ def estimate_relative_pose(
         raise ValueError(f"x1, x2: expected equal shapes [M, 2], got {x1.shape}, {x2.shape}")
     if len(x1) < max(opts.min_inliers, 5):
         return None
-    E, mask = cv2.findEssentialMat(x1, x2, K, method=cv2.USAC_MAGSAC, prob=opts.confidence,
-                                   threshold=opts.max_epipolar_error_px,
-                                   maxIters=opts.max_iterations)
+    try:
+        E, mask = cv2.findEssentialMat(x1, x2, K, method=cv2.USAC_MAGSAC, prob=opts.confidence,
+                                       threshold=opts.max_epipolar_error_px,
+                                       maxIters=opts.max_iterations)
+    except cv2.error:  # USAC asserts when it finds no model (degenerate point sets)
+        return None
     if E is None or mask is None or E.shape[0] < 3:
         return None
     E = E[:3]

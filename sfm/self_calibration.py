@@ -187,10 +187,14 @@ def estimate_focal(
         p2 = np.ascontiguousarray(tracks.xy[idx, j])
         if np.median(np.linalg.norm(p1 - p2, axis=1)) < 2.0:
             continue  # no motion at all: votes for nothing
-        F, fmask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, opts.max_epipolar_error_px,
-                                          0.999, 1000)
-        Hm, hmask = cv2.findHomography(p1, p2, cv2.USAC_MAGSAC, 2.0 * opts.max_epipolar_error_px,
-                                       maxIters=1000, confidence=0.999)
+        try:
+            F, fmask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC,
+                                              opts.max_epipolar_error_px, 0.999, 1000)
+            Hm, hmask = cv2.findHomography(p1, p2, cv2.USAC_MAGSAC,
+                                           2.0 * opts.max_epipolar_error_px, maxIters=1000,
+                                           confidence=0.999)
+        except cv2.error:  # USAC asserts when it finds no model (degenerate point sets)
+            continue
         n_f = int(fmask.sum()) if fmask is not None else 0
         n_h = int(hmask.sum()) if hmask is not None else 0
         if Hm is not None and n_h >= opts.homography_inlier_ratio * max(n_f, 1):
