@@ -419,8 +419,10 @@ def _check_not_collapsed(cam_from_world: np.ndarray, points: np.ndarray) -> None
     """Raise SfmError when the registered cameras ([K, 4, 4]) sit on one point while the
     points ([M, 3]) are at finite distance: translation fell into the scale gauge (BA on
     tracks that barely constrain it), which would otherwise pass as a trajectory."""
-    if len(cam_from_world) < 2 or len(points) == 0:
+    if len(cam_from_world) < 2:
         return
+    if len(points) == 0:
+        raise SfmError("no static point survived triangulation: no trajectory is reported")
     centres = -np.einsum("tji,tj->ti", cam_from_world[:, :3, :3], cam_from_world[:, :3, 3])
     spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
     distance = float(np.median(np.linalg.norm(points - centres.mean(0), axis=1)))
