@@ -23,11 +23,11 @@ import numpy as np
 
 log = logging.getLogger("datap")
 
-# The bundled default: a deterministic generated clip (evaluation split, a few movers),
-# so the demo needs no data files and carries no third-party licence.
-DEMO_SEED = 1_000_000_001
-DEMO_OPTIONS = dict(num_frames=48, image_size=(384, 288), num_tracks=256,
-                    difficulty="few_movers", trajectory="sideways")
+# The bundled default: a deterministic generated clip (evaluation split: several movers,
+# the camera moving forward), so the demo needs no data files and carries no third-party
+# licence. It is clip many_movers_1000000006 of the end-to-end benchmark.
+DEMO_SEED = 1_000_000_006
+DEMO_OPTIONS = dict(num_frames=48, image_size=(320, 240), num_tracks=256)
 
 EXIT_INTERNAL_ERROR = 1
 EXIT_USER_ERROR = 2
@@ -123,11 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--depth-model", default=None,
                         help="your own ONNX monocular depth model (MiDaS/DPT/Depth-Anything "
                              "style) instead of the built-in one; 'none' for no depth")
-    parser.add_argument("--segmentation", default="learned",
+    parser.add_argument("--segmentation", default=None,
                         choices=("learned", "epipolar", "tracker"),
-                        help="how moving tracks are found (default: learned head)")
-    parser.add_argument("--tracker", default="datap", choices=("datap", "lk"),
-                        help="the DATAP network (default) or classical pyramidal LK")
+                        help="how moving tracks are found: the learned depth-aware head, the "
+                             "epipolar test, or the tracker's own head (default: epipolar "
+                             "with --tracker lk, learned with --tracker datap)")
+    parser.add_argument("--tracker", default="lk", choices=("datap", "lk"),
+                        help="classical pyramidal LK (default: on our benchmarks its tracks "
+                             "give better poses than the current DATAP checkpoint) or the "
+                             "DATAP network")
     parser.add_argument("--tracks", type=int, default=768, help="tracks alive at a time")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
@@ -162,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"--depth-model {depth_file}: no such file")
         options = PipelineOptions(
             num_tracks=args.tracks, tracker=args.tracker, threads=args.threads, depth=depth,
-            segmentation=args.segmentation,
+            segmentation=args.segmentation or ("learned" if args.tracker == "datap"
+                                               else "epipolar"),
             intrinsics=_parse_intrinsics(args.intrinsics) if args.intrinsics else None,
             resize_long_side=args.resize)
         if args.demo:

@@ -50,8 +50,11 @@ LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long 
 class PipelineOptions:
     """Settings of one run; every field has a working default.
 
-    num_tracks: about this many tracks alive at a time. tracker: "datap" (the network,
-    through onnxruntime) or "lk" (OpenCV pyramidal LK, the classical baseline). threads:
+    num_tracks: about this many tracks alive at a time. tracker: "lk" (OpenCV pyramidal
+    LK) or "datap" (the network, through onnxruntime). The defaults (LK tracks, epipolar
+    segmentation) are the combination that gives the best poses in docs/benchmarks.md
+    ("End to end") with the current checkpoints; the DATAP tracker with the learned head
+    is one option away. threads:
     onnxruntime intra-op threads (None: all cores). depth: "builtin", "none", or the path
     of a user ONNX depth model. consistent_depth: align each frame's depth to its
     neighbours through the static tracks before use. segmentation: one of
@@ -63,11 +66,11 @@ class PipelineOptions:
     """
 
     num_tracks: int = 768
-    tracker: str = "datap"
+    tracker: str = "lk"
     threads: int | None = None
     depth: str = "builtin"
     consistent_depth: bool = True
-    segmentation: str = "learned"
+    segmentation: str = "epipolar"
     dynamic_threshold: float = 0.5
     intrinsics: tuple[float, float, float, float] | None = None
     model_dir: str | None = None

@@ -54,8 +54,8 @@ class Result:
     colors: np.ndarray
     frame_index: np.ndarray
     sfm_points: np.ndarray  # [N, 3] triangulated static tracks (NaN where none)
-    sfm_point_inlier: np.ndarray  # [N] bool, the points SfM trusts
     timings_s: dict[str, float] = field(default_factory=dict)
+    sfm_point_inlier: np.ndarray | None = None  # [N] bool, the points SfM trusts
     info: dict = field(default_factory=dict)
     preview_frame: np.ndarray | None = None  # [H, W, 3] uint8 RGB, the middle frame
     work_frames: np.ndarray | None = None  # [T, h, w, 3] the frames at work resolution

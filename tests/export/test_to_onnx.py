@@ -43,12 +43,16 @@ def test_manifest_contents(exported, tiny_checkpoint):
     ckpt = manifest["checkpoint"]
     assert ckpt["sha256"] == sha256_file(tiny_checkpoint) and ckpt["step"] == 123
     assert ckpt["config"]["window"] == 4 and ckpt["config"]["feature_dim"] == 16
-    assert set(manifest["models"]) == {"encoder", "window_step"}
+    # the tracker's two parts, plus depth / segmentation when their checkpoints are committed
+    assert {"encoder", "window_step"} <= set(manifest["models"])
+    assert set(manifest["models"]) <= {"encoder", "window_step", "depth", "segmentation"}
     for name, entry in manifest["models"].items():
         assert entry["file"] == f"{name}.onnx"
         assert entry["sha256"] == sha256_file(exported / entry["file"])
-        assert entry["meta"]["opset"] == 17 and entry["meta"]["input_size"] == [256, 192]
-        assert "step123" in entry["version"]
+        assert entry["meta"]["opset"] == 17
+        if name in ("encoder", "window_step"):  # the tiny tracker's own checkpoint
+            assert entry["meta"]["input_size"] == [256, 192]
+            assert "step123" in entry["version"]
     enc, step = manifest["models"]["encoder"], manifest["models"]["window_step"]
     assert enc["inputs"] == [dict(name="frames", dtype="float32", shape=["T", 3, 192, 256])]
     assert enc["outputs"][0]["shape"] == ["T", 16, 48, 64]

@@ -13,18 +13,19 @@ from runtime.cli import EXIT_USER_ERROR, build_parser, main
 
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     out_dir = tmp_path / "demo"
-    code = main(["--demo", "-o", str(out_dir), "-q", "--tracks", "384", "--threads", "1"])
+    code = main(["--demo", "-o", str(out_dir), "-q", "--threads", "1"])
     printed = capsys.readouterr()
     assert code == 0, printed.err
-    assert "demo clip: 48 frames 384x288" in printed.out
+    assert "demo clip: 48 frames 320x240" in printed.out
     summary = json.loads((out_dir / "summary.json").read_text())
     assert summary["frames"] == 48 and summary["depth"] == "builtin"
-    assert summary["segmentation"] == "learned"
+    assert summary["segmentation"] == "epipolar"  # the default with the default LK tracker
     assert set(summary["time_s"]) == {"track", "segment", "sfm", "fuse"}
-    assert summary["registered"] >= 2 and summary["tracks"] > 100
+    assert summary["registered"] >= 40 and summary["tracks"] > 300  # 48/48 when measured
     poses = np.loadtxt(out_dir / "poses_tum.txt", ndmin=2)
     assert len(poses) == summary["registered"]
-    assert cv2.imread(str(out_dir / "preview.png")).shape[:2] == (288, 384 + 288)
+    assert cv2.imread(str(out_dir / "preview.png")).shape[:2] == (240, 320 + 240)
+    assert summary["points"] > 1000  # the fused cloud
     truth = json.loads((out_dir / "ground_truth_comparison.json").read_text())
     assert truth["true_focal_px"] > 0
     assert (out_dir / "clip" / "video.mp4").is_file()

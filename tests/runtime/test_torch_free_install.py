@@ -46,19 +46,47 @@ def test_torch_is_not_importable_there(runtime_venv):
 def test_datap_run_on_a_generated_video(runtime_venv, tmp_path):
     bin_dir = runtime_venv / "bin"
     clip = tmp_path / "clip"
-    made = _run([str(bin_dir / "python"), "-m", "synth", str(clip), "--seed", "1000000005",
-                 "--frames", "24", "--size", "320x240", "--tracks", "64"])
+    made = _run([str(bin_dir / "python"), "-m", "synth", str(clip), "--seed", "1000000006",
+                 "--frames", "48", "--size", "320x240", "--tracks", "64"])
     assert made.returncode == 0, made.stderr[-2000:]
     out = tmp_path / "result"
     run = _run([str(bin_dir / "datap-run"), str(clip / "video.mp4"), "-o", str(out), "-q",
-                "--tracks", "256", "--threads", "2"], cwd=tmp_path)
+                "--threads", "2"], cwd=tmp_path)
     assert run.returncode in (0, 3), run.stdout[-2000:] + run.stderr[-3000:]
     assert "Traceback" not in run.stderr
     for name in OUTPUTS:
         assert (out / name).is_file(), f"{name} missing; stdout: {run.stdout[-1000:]}"
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 24 and summary["image_size"] == [320, 240]
-    assert summary["tracks"] > 50
+    assert summary["frames"] == 48 and summary["image_size"] == [320, 240]
+    assert summary["tracks"] > 300 and summary["depth"] == "builtin"
+
+
+ONNX_PATH = """
+import json, sys, numpy as np, synth
+from runtime.sessions import OnnxTracker
+from runtime.streaming import StreamOptions, track_stream
+from runtime.segmentation import OnnxSegmenter
+from runtime.depth import BuiltinDepth
+clip = synth.generate_clip(1000000006, num_frames=12, image_size=(320, 240), num_tracks=16)
+s = track_stream(iter(clip.frames), 12, OnnxTracker(threads=2),
+                 options=StreamOptions(num_tracks=128))
+d = BuiltinDepth(threads=2).predict(clip.frames[0])
+p = OnnxSegmenter(threads=2).predict(s.tracks, s.visible, None, (320, 240), s.dynamic)
+print(json.dumps(dict(tracks=int(s.tracks.shape[0]), depth_shape=list(d.shape),
+                      depth_positive=bool(np.nanmin(d) > 0), probs=int(p.shape[0]),
+                      torch="torch" in sys.modules)))
+"""
+
+
+def test_the_shipped_onnx_models_run_there(runtime_venv):
+    """The DATAP tracker, the depth network and the segmentation head (the non-default
+    tracker path) run from the installed package data."""
+    done = _run([str(runtime_venv / "bin" / "python"), "-c", ONNX_PATH])
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got["tracks"] > 50 and got["probs"] == got["tracks"]
+    assert got["depth_shape"] == [240, 320] and got["depth_positive"]
+    assert not got["torch"]
 
 
 def test_a_user_mistake_is_one_line_and_writes_nothing(runtime_venv, tmp_path):
