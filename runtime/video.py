@@ -7,6 +7,7 @@ line that says what to fix; the CLI prints it without a traceback.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,10 @@ import numpy as np
 __all__ = ["IMAGE_SUFFIXES", "InputError", "VideoInfo", "FrameSource", "open_frames"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+# FFmpeg's own log lines (e.g. "moov atom not found" for a corrupt file) would reach users
+# beside our one-line error; OpenCV reads this when it first opens a video.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 MIN_FRAMES = 3
 
 
