@@ -172,12 +172,11 @@ def clip_depth(clip: dict, mode: str, rng: np.random.Generator | None = None,
     return np.asarray(predict_depth(clip["frames"], depth_model), dtype=np.float32)
 
 
-def make_seg_sample(clip: dict, rng: np.random.Generator, cfg: SegTrainConfig,
-                    depth: np.ndarray | None) -> dict[str, np.ndarray]:
-    """One sample: features [N, T, 10], visible [N, T] float32, dynamic [N] float32."""
-    tracks, visible, dynamic = clip["tracks"], clip["visible"], clip["dynamic"]
+def _crop_and_flip(tracks: np.ndarray, visible: np.ndarray, depth: np.ndarray | None,
+                   width: int, rng: np.random.Generator, cfg: SegTrainConfig):
+    """A random temporal crop of tracks [N, T, 2], visible [N, T] and depth [T, H, W] (or
+    None), randomly reversed in time and mirrored left-right; (tracks, visible, depth)."""
     T_all = tracks.shape[1]
-    H, W = clip["depth"].shape[1:3]
     T = int(rng.integers(cfg.min_frames, min(cfg.max_frames, T_all) + 1))
     t0 = int(rng.integers(0, T_all - T + 1))
     tracks = tracks[:, t0:t0 + T].astype(np.float32)
@@ -188,8 +187,17 @@ def make_seg_sample(clip: dict, rng: np.random.Generator, cfg: SegTrainConfig,
         d = d[::-1] if d is not None else None
     if rng.random() < 0.5:
         tracks = tracks.copy()
-        tracks[..., 0] = (W - 1) - tracks[..., 0]
+        tracks[..., 0] = (width - 1) - tracks[..., 0]
         d = d[:, :, ::-1] if d is not None else None
+    return tracks, visible, d
+
+
+def make_seg_sample(clip: dict, rng: np.random.Generator, cfg: SegTrainConfig,
+                    depth: np.ndarray | None) -> dict[str, np.ndarray]:
+    """One sample: features [N, T, 10], visible [N, T] float32, dynamic [N] float32."""
+    tracks, visible, dynamic = clip["tracks"], clip["visible"], clip["dynamic"]
+    H, W = clip["depth"].shape[1:3]
+    tracks, visible, d = _crop_and_flip(tracks, visible, depth, W, rng, cfg)
     ok = np.flatnonzero(visible.sum(1) >= 2)
     chosen = rng.choice(ok, size=min(cfg.num_tracks, ok.size), replace=False)
     tracks, visible, dynamic = tracks[chosen], visible[chosen], dynamic[chosen]
@@ -204,20 +212,8 @@ def make_tracker_sample(clip: dict, tr: dict, rng: np.random.Generator, cfg: Seg
                         depth: np.ndarray | None) -> dict[str, np.ndarray]:
     """Like `make_seg_sample`, from the frozen tracker's output tr (`tracker_outputs`)."""
     tracks, visible, dynamic = tr["tracks"], tr["visible"], tr["dynamic_gt"]
-    T_all = tracks.shape[1]
     H, W = clip["depth"].shape[1:3]
-    T = int(rng.integers(cfg.min_frames, min(cfg.max_frames, T_all) + 1))
-    t0 = int(rng.integers(0, T_all - T + 1))
-    tracks = tracks[:, t0:t0 + T].astype(np.float32)
-    visible = visible[:, t0:t0 + T] & np.isfinite(tracks).all(-1)
-    d = depth[t0:t0 + T] if depth is not None else None
-    if rng.random() < 0.5:
-        tracks, visible = tracks[:, ::-1], visible[:, ::-1]
-        d = d[::-1] if d is not None else None
-    if rng.random() < 0.5:
-        tracks = tracks.copy()
-        tracks[..., 0] = (W - 1) - tracks[..., 0]
-        d = d[:, :, ::-1] if d is not None else None
+    tracks, visible, d = _crop_and_flip(tracks, visible, depth, W, rng, cfg)
     ok = np.flatnonzero(visible.sum(1) >= 2)
     tracks, visible, dynamic = tracks[ok], visible[ok], dynamic[ok]
     d_tr = sample_depth(np.ascontiguousarray(d), tracks) if d is not None else None

@@ -28,6 +28,7 @@ import numpy as np
 
 from runtime.seg_features import track_features
 from runtime.sessions import create_session, model_entry
+from runtime.windows import window_starts
 
 __all__ = ["DYNAMIC_THRESHOLD", "DEFAULT_FUSION", "fuse_dynamic", "seg_window_starts",
            "head_logits", "OnnxSegmenter"]
@@ -55,15 +56,11 @@ def fuse_dynamic(head_logit: np.ndarray | None, tracker_prob: np.ndarray | None,
 
 
 def seg_window_starts(num_frames: int, window: int, stride: int) -> list[int]:
-    """Start frames of the windows covering num_frames frames (one window if T <= window)."""
-    if window < 2 or stride < 1 or stride > window:
+    """Start frames of the windows covering num_frames frames (one window if T <= window);
+    `runtime.windows.window_starts`, with at least 2 frames a window (motion needs two)."""
+    if window < 2:
         raise ValueError(f"need 2 <= window and 1 <= stride <= window, got {window}, {stride}")
-    if num_frames <= window:
-        return [0]
-    starts = list(range(0, num_frames - window + 1, stride))
-    if starts[-1] + window < num_frames:
-        starts.append(num_frames - window)
-    return starts
+    return window_starts(num_frames, window, stride)
 
 
 def head_logits(run: Callable[[np.ndarray, np.ndarray], np.ndarray], tracks: np.ndarray,
