@@ -21,9 +21,10 @@ Conditioning: least_squares runs in variables y with x = x_ref + P y for a const
 at x_ref. `preconditioner='schur'` (default): P eliminates the points (a camera step moves
 each point by its optimal response) and whitens the reduced camera system with its dense
 Cholesky factor, so J P is orthonormal at x_ref and LSMR needs a few iterations per step
-(sfm.schur; the Jacobian goes to least_squares as a LinearOperator). Because the robust
-weights change in the first iterations, least_squares runs in segments of evaluations, each
-from a P rebuilt at the current point (`schur_refresh_evaluations`, doubling).
+(sfm.schur; the Jacobian goes to least_squares as a LinearOperator). A change of variables
+is only exact where it is built, so least_squares takes one trust-region step per call, each
+from a P rebuilt at the current point, and `_solve_schur` carries the trust radius across
+calls: every step is an exact Schur-complement step, as in Ceres' Schur solvers.
 `preconditioner='block_jacobi'`: P block diagonal with (J_b^T J_b)^(-1/2) per camera (6x6)
 and per point (3x3), plus x_scale='jac'.
 After each solve, observations above `max_reproj_error_px` are dropped and it solves again.
@@ -81,7 +82,7 @@ class BundleAdjustmentOptions:
     principal_point_prior_xy: tuple[float, float] | None = None
     #: hold every translation fixed (pure rotation: points act as directions)
     fix_translations: bool = False
-    #: residual evaluations per round (least_squares max_nfev)
+    #: residual evaluations per round (least_squares max_nfev; with 'schur', steps)
     max_iterations: int = 50
     function_tolerance: float = 1e-8
     parameter_tolerance: float = 1e-8
@@ -90,15 +91,11 @@ class BundleAdjustmentOptions:
     tr_solver: str = "lsmr"
     #: change of variables that conditions J for LSMR: 'schur' (points eliminated, dense
     #: reduced camera system; see sfm.schur), 'block_jacobi' (per camera and point block) or
-    #: 'auto': 'schur' up to `max_schur_frames` free frames, else 'block_jacobi' (measured
-    #: on one loaded core: schur 2.8x faster at 116 frames x 88k observations, 2x slower at
-    #: 300 frames x 1k tracks, where the dense 6F x 6F system dominates).
-    #: 'schur' needs tr_solver='lsmr'
+    #: 'auto': 'schur' up to `max_schur_frames` free frames, else 'block_jacobi' (one core:
+    #: schur 3.2x faster at 50 frames x 1k tracks, 1.7x at 300 x 1k; the dense 6F x 6F
+    #: Cholesky per step grows as F^3, hence the cap). 'schur' needs tr_solver='lsmr'
     preconditioner: str = "auto"
-    max_schur_frames: int = 150
-    #: residual evaluations before the Schur preconditioner is first rebuilt (then doubling)
-    schur_refresh_evaluations: int = 4
-    schur_max_segment_evaluations: int = 1000
+    max_schur_frames: int = 600
     #: eigenvalue floor of the points' 3x3 blocks, relative to their largest: poorly
     #: triangulated points would otherwise make the change of variables stale after a step
     schur_point_floor: float = 1e-6
@@ -580,92 +577,118 @@ def bundle_adjust(
                                   num_evaluations=n_eval, solve_time_s=solve_time, status=status)
 
 
+def _lsmr_options(opts: BundleAdjustmentOptions) -> dict:
+    """tr_options for least_squares' LSMR (empty for the exact solver)."""
+    if opts.tr_solver != "lsmr":
+        return {}
+    # LSMR's default tolerances stop it after a step or two on BA (the residual is
+    # dominated by noise): iterate to lsmr_max_iterations instead
+    return {"atol": opts.lsmr_tolerance, "btol": opts.lsmr_tolerance, "conlim": 0.0,
+            "maxiter": opts.lsmr_max_iterations}
+
+
 def _solve(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
            opts: BundleAdjustmentOptions, callback: Callable[[], None] | None
            ) -> tuple[np.ndarray, dict, int]:
-    """least_squares on one problem from x_ref; returns x, {initial_cost, cost, message}, nfev.
+    """least_squares on one problem from x_ref; returns x, {initial_cost, cost, message}, nfev."""
+    if opts.preconditioner == "schur":
+        return _solve_schur(prob, x_ref, t_fixed, opts, callback)
+    P = block_jacobi(prob.jacobian(x_ref, t_fixed), prob)
 
-    With the Schur preconditioner least_squares runs in segments of residual evaluations,
-    each from a preconditioner rebuilt at the current point (the robust weights change a
-    lot in the first iterations, which a stale preconditioner pays for in LSMR iterations):
-    `schur_refresh_evaluations` for the first, doubling after each, until least_squares
-    converges or `max_iterations` evaluations are spent.
-    """
-    tr_options = {}
-    if opts.tr_solver == "lsmr":
-        # LSMR's default tolerances stop it after a step or two on BA (the residual is
-        # dominated by noise): iterate to lsmr_max_iterations instead
-        tr_options = {"atol": opts.lsmr_tolerance, "btol": opts.lsmr_tolerance,
-                      "conlim": 0.0, "maxiter": opts.lsmr_max_iterations}
+    def fun(y):
+        if callback is not None:
+            callback()
+        return prob.residuals(x_ref + P @ y, t_fixed)
 
-    def run(x0: np.ndarray, max_nfev: int, radius: float = 1.0):
-        J0 = prob.jacobian(x0, t_fixed)
-        r0 = prob.residuals(x0, t_fixed)
-        if opts.preconditioner == "schur":
-            # least_squares stays the solver: the Schur complement enters as a constant
-            # change of variables (sfm.schur), J as a LinearOperator for its LSMR
-            pre = SchurPreconditioner(J0, prob.camera_columns(), prob.point_columns(),
-                                      point_floor=opts.schur_point_floor)
-
-            def to_x(y):
-                return x0 + pre.to_x(y)
-
-            def jac(y):
-                return pre.operator(J0 if not y.any() else prob.jacobian(to_x(y), t_fixed))
-
-            # trust region in y: the first Gauss-Newton step (about P^T J^T r, J P being
-            # near-orthonormal) fits in the initial radius
-            g = pre.from_x_dual(J0.T @ r0)
-            x_scale = max(radius * float(np.linalg.norm(g)), 1e-12)
-        else:
-            P = block_jacobi(J0, prob)
-
-            def to_x(y):
-                return x0 + P @ y
-
-            def jac(y):
-                return (prob.jacobian(to_x(y), t_fixed) @ P).tocsr()
-
-            x_scale = "jac"
-
-        def fun(y):
-            if callback is not None:
-                callback()
-            return r0 if not y.any() else prob.residuals(to_x(y), t_fixed)
-
-        y0 = np.zeros(prob.n_params)
-        res = least_squares(fun, y0, jac=jac, method="trf", loss="linear", x_scale=x_scale,
-                            tr_solver=opts.tr_solver, tr_options=dict(tr_options),
-                            max_nfev=max_nfev, ftol=opts.function_tolerance,
-                            xtol=opts.parameter_tolerance, gtol=opts.gradient_tolerance,
-                            verbose=opts.verbose)
-        return to_x(res.x), res
+    def jac(y):
+        return (prob.jacobian(x_ref + P @ y, t_fixed) @ P).tocsr()
 
     initial_cost = 0.5 * float(np.sum(prob.residuals(x_ref, t_fixed) ** 2))
-    if opts.preconditioner != "schur":
-        x, res = run(x_ref, opts.max_iterations)
-        return x, {"initial_cost": initial_cost, "cost": float(res.cost),
-                   "message": res.message}, int(res.nfev)
-    x, left, nfev = x_ref, opts.max_iterations, 0
-    segment = max(opts.schur_refresh_evaluations, 2)
-    cost, radius, message = initial_cost, 1.0, ""
-    while left > 0:
-        x_new, res = run(x, min(segment, left), radius)
-        nfev += int(res.nfev)
-        left -= int(res.nfev)
-        new_cost = float(res.cost)
-        message = res.message
-        if res.x.any() and new_cost < cost:  # a step was accepted
-            converged = cost - new_cost <= opts.function_tolerance * cost
-            x, cost = x_new, new_cost
-            radius = min(4.0 * radius, 1.0)
-            if converged or res.status > 0:
+    res = least_squares(fun, np.zeros(prob.n_params), jac=jac, method="trf", loss="linear",
+                        x_scale="jac", tr_solver=opts.tr_solver,
+                        tr_options=_lsmr_options(opts), max_nfev=opts.max_iterations,
+                        ftol=opts.function_tolerance, xtol=opts.parameter_tolerance,
+                        gtol=opts.gradient_tolerance, verbose=opts.verbose)
+    return x_ref + P @ res.x, {"initial_cost": initial_cost, "cost": float(res.cost),
+                               "message": res.message}, int(res.nfev)
+
+
+def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
+                 opts: BundleAdjustmentOptions, callback: Callable[[], None] | None
+                 ) -> tuple[np.ndarray, dict, int]:
+    """least_squares one trust-region step at a time, each in variables whitened at the
+    current point (sfm.schur), so every step is an exact Schur-complement step.
+
+    A change of variables is only exact where it is built, and least_squares cannot change
+    its variables between iterations; so each call takes one step (max_nfev=2: the start,
+    one trial) and this loop keeps the trust radius across calls with the usual
+    actual-to-predicted reduction rule (the radius is in units of the Gauss-Newton step
+    length, which J P orthonormal makes |P^T g|). The Jacobian least_squares evaluates at
+    an accepted step is the next step's J.
+    """
+    tr_options = _lsmr_options(opts)
+    x = x_ref
+    J = prob.jacobian(x, t_fixed)
+    r = prob.residuals(x, t_fixed)
+    cost = initial_cost = 0.5 * float(r @ r)
+    radius, nfev, message = 1.0, 0, "no step taken"
+    while nfev < opts.max_iterations:
+        pre = SchurPreconditioner(J, prob.camera_columns(), prob.point_columns(),
+                                  point_floor=opts.schur_point_floor)
+        g_norm = float(np.linalg.norm(pre.from_x_dual(J.T @ r)))
+        if g_norm <= opts.gradient_tolerance:
+            message = "`gtol` termination condition is satisfied."
+            break
+        seen: dict = {}
+
+        def fun(y, x0=x, r0=r, pre=pre, seen=seen):
+            if not y.any():
+                return r0
+            if callback is not None:
+                callback()
+            seen["r"] = prob.residuals(x0 + pre.to_x(y), t_fixed)
+            return seen["r"]
+
+        def jac(y, x0=x, J0=J, pre=pre, seen=seen):
+            if y.any():
+                J0 = seen["J"] = prob.jacobian(x0 + pre.to_x(y), t_fixed)
+            return pre.operator(J0)
+
+        res = least_squares(fun, np.zeros(prob.n_params), jac=jac, method="trf",
+                            loss="linear", x_scale=radius * g_norm, tr_solver="lsmr",
+                            tr_options=dict(tr_options), max_nfev=2,
+                            ftol=opts.function_tolerance, xtol=opts.parameter_tolerance,
+                            gtol=opts.gradient_tolerance, verbose=opts.verbose)
+        nfev += 1
+        step = pre.to_x(res.x)
+        if not res.x.any() or float(res.cost) >= cost:
+            radius *= 0.25  # rejected: least_squares has already left x where it was
+            message = res.message
+            if radius < 1e-10:
                 break
-        else:  # no step accepted: a smaller trust region from the next preconditioner
+            continue
+        Jd = J @ step
+        predicted = -float(r @ Jd) - 0.5 * float(Jd @ Jd)
+        actual = cost - float(res.cost)
+        ratio = actual / predicted if predicted > 0 else 0.0
+        step_len = float(np.linalg.norm(res.x)) / (radius * g_norm)
+        if ratio < 0.25:
             radius *= 0.25
-            if radius < 1e-8:
-                break
-        segment = min(2 * segment, opts.schur_max_segment_evaluations)
+        elif ratio > 0.75 and step_len > 0.95:
+            radius = min(2.0 * radius, 1e3)
+        x, r, J = x + step, seen["r"], seen.get("J")
+        if J is None:
+            J = prob.jacobian(x, t_fixed)
+        converged = actual <= opts.function_tolerance * cost
+        cost = float(res.cost)
+        message = res.message
+        if converged:
+            message = "`ftol` termination condition is satisfied."
+            break
+        if float(np.linalg.norm(step)) <= opts.parameter_tolerance * (
+                opts.parameter_tolerance + float(np.linalg.norm(x))):
+            message = "`xtol` termination condition is satisfied."
+            break
     return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
 
 

@@ -121,6 +121,13 @@ class PipelineOptions:
     global_positioning: GlobalPositioningOptions = field(
         default_factory=GlobalPositioningOptions)
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
+    #: widest-ray angle the points entering BA need (stage 5; the final triangulation
+    #: keeps `triangulation.min_tri_angle_deg` for the reported points). Lower than the
+    #: reported points' threshold: on orbits and distant scenes most true points have
+    #: 0.5-1.5 deg, and a 1 deg cut keeps only the points that a too short focal spreads
+    #: out (eval clip 2 with the true intrinsics: ATE 1.34 % of the path at 1 deg, 0.59 %
+    #: at 0.25 deg); BA's robust loss copes with the poorly constrained depths.
+    ba_min_tri_angle_deg: float = 0.25
     bundle_adjustment: BundleAdjustmentOptions = field(default_factory=BundleAdjustmentOptions)
     #: after BA: tracks whose residuals fail a chi-square test are dropped and BA re-runs
     track_rejection: TrackRejectionOptions = field(default_factory=TrackRejectionOptions)
@@ -343,7 +350,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
         # 5. triangulation
         with run.stage("triangulation"):
             if "triangulation" not in run.skip:
-                tri = triangulate_tracks(R, t, camera.K, obs, N, opts.triangulation)
+                tri = triangulate_tracks(R, t, camera.K, obs, N, replace(
+                    opts.triangulation, min_tri_angle_deg=opts.ba_min_tri_angle_deg))
                 points = tri.points
                 ba_obs = obs.subset(tri.obs_inlier)
             else:

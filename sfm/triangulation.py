@@ -250,11 +250,17 @@ def triangulate_tracks(
     inlier = posed[obs.frame] & (obs.weight > 0)
     w = np.where(inlier, obs.weight, 0.0)
     X = np.full((num_tracks, 3), np.nan)
+    redo = np.ones(len(obs), bool)  # observations of the tracks to (re)triangulate
+    err = np.full(len(obs), np.inf)
     for _ in range(max(opts.num_rounds, 1)):
-        w = np.where(inlier, obs.weight, 0.0)
-        X = triangulate_dlt(Rf, tf, K, obs, num_tracks, w)
-        X = refine_points(Rf, tf, K, obs, X, w, opts.num_refine_iterations)
-        err, _ = reprojection_errors(Rf, tf, K, obs, X, k1)
+        # only the tracks that lost an observation last round change
+        sub = obs.subset(redo)
+        w = np.where(inlier[redo], sub.weight, 0.0)
+        X_sub = triangulate_dlt(Rf, tf, K, sub, num_tracks, w)
+        X_sub = refine_points(Rf, tf, K, sub, X_sub, w, opts.num_refine_iterations)
+        changed = np.unique(sub.track)
+        X[changed] = X_sub[changed]
+        err[redo], _ = reprojection_errors(Rf, tf, K, sub, X, k1)
         # drop the worst inlier observation of each track whose worst error is too large
         # (one bad observation spoils all of a track's errors, so not all above threshold)
         e_in = np.where(inlier, err, -1.0)
@@ -264,6 +270,9 @@ def triangulate_tracks(
         if not drop.any():
             break
         inlier = inlier & ~drop
+        dropped = np.zeros(num_tracks, bool)
+        dropped[obs.track[drop]] = True
+        redo = dropped[obs.track]
     err, _ = reprojection_errors(Rf, tf, K, obs, X, k1)
     inlier = posed[obs.frame] & (obs.weight > 0) & (err <= opts.max_reproj_error_px)
     angle = triangulation_angles_deg(Rf, tf, obs, X, inlier.astype(np.float64))

@@ -104,13 +104,15 @@ def test_schur_and_block_jacobi_reach_the_same_cost():
     t0[0] = cfw[0, :3, 3]
     X0 = clip.points_world[:, 0] + rng.normal(0, 0.02, (80, 3))
     cam = Camera.centred(clip.width, clip.height, 1.03 * clip.K[0, 0])
-    costs = {}
+    costs, evals = {}, {}
     for pc in ("schur", "block_jacobi"):
         opts = BundleAdjustmentOptions(num_rounds=1, max_iterations=200, preconditioner=pc)
         res = bundle_adjust(R0, t0, X0, cam, obs, 0, opts)
-        costs[pc] = res.final_cost
+        costs[pc], evals[pc] = res.final_cost, res.num_evaluations
         assert res.final_cost < 0.1 * res.initial_cost
     assert costs["schur"] == pytest.approx(costs["block_jacobi"], rel=1e-6)
+    # every Schur step is an exact Gauss-Newton / trust-region step: few of them
+    assert evals["schur"] <= 12 and evals["schur"] < evals["block_jacobi"], evals
     with pytest.raises(ValueError, match="preconditioner must be one of"):
         bundle_adjust(R0, t0, X0, cam, obs, 0, BundleAdjustmentOptions(preconditioner="ilu"))
 
