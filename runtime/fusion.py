@@ -38,11 +38,17 @@ class FusionOptions:
     mask_depth_rel: float = 0.2  # dynamic masks follow depth edges: this relative depth
     #                              difference counts as one mask radius; 0: image only
     dynamic: bool = True  # add the per-frame points of the dynamic regions
+    chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
+    #                         memory stays bounded on long clips (one volume of a 48-frame
+    #                         320x240 clip takes 1.5 GB); 0: one volume for the whole clip
 
     def __post_init__(self) -> None:
         for name in ("voxel_frac", "trunc_voxels", "max_depth_frac", "outlier_std_ratio"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.chunk_frames < 0:
+            raise ValueError(f"chunk_frames must be >= 0 (0 = one volume), got "
+                             f"{self.chunk_frames}")
         if self.dynamic_stride_px < 1 or self.outlier_neighbours < 1:
             raise ValueError("dynamic_stride_px and outlier_neighbours must be at least 1")
         if self.edge_rel < 0 or self.mask_depth_rel < 0:
@@ -133,6 +139,8 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
     frames [T, H, W, 3] uint8 RGB, depths [T, H, W] aligned z-depth (NaN or 0 = none),
     static_masks [T, H, W] bool, world_from_cam [T, 4, 4] (NaN rows are skipped).
     Pixels at depth discontinuities (`depth_edges`, options.edge_rel) are left out.
+    Every options.chunk_frames frames the volume's points are extracted (voxel-downsampled)
+    and a fresh volume starts, so memory does not grow with the clip's length.
     progress(1) is called after each frame.
     """
     t, h, w = depths.shape
@@ -141,26 +149,35 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
         return np.zeros((0, 3)), np.zeros((0, 3))
     median = float(np.median(valid_depth))
     voxel = options.voxel_frac * median
-    volume = o3d.pipelines.integration.ScalableTSDFVolume(
-        voxel_length=voxel, sdf_trunc=options.trunc_voxels * voxel,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
     intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    chunk = options.chunk_frames or t
+    points, colors = [], []
+    volume = None
     for i in range(t):
         if progress is not None:
             progress(1)
-        if not np.all(np.isfinite(world_from_cam[i])):
-            continue
-        keep = static_masks[i] & np.isfinite(depths[i])
-        if options.edge_rel > 0:
-            keep &= ~depth_edges(depths[i], options.edge_rel)
-        depth = np.where(keep, depths[i], 0.0)
-        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(frames[i])),
-            o3d.geometry.Image(depth.astype(np.float32)), depth_scale=1.0,
-            depth_trunc=options.max_depth_frac * median, convert_rgb_to_intensity=False)
-        volume.integrate(rgbd, intrinsic, np.linalg.inv(world_from_cam[i]))
-    cloud = volume.extract_point_cloud()
-    return np.asarray(cloud.points), np.asarray(cloud.colors)
+        if volume is None:
+            volume = o3d.pipelines.integration.ScalableTSDFVolume(
+                voxel_length=voxel, sdf_trunc=options.trunc_voxels * voxel,
+                color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+        if np.all(np.isfinite(world_from_cam[i])):
+            keep = static_masks[i] & np.isfinite(depths[i])
+            if options.edge_rel > 0:
+                keep &= ~depth_edges(depths[i], options.edge_rel)
+            depth = np.where(keep, depths[i], 0.0)
+            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                o3d.geometry.Image(np.ascontiguousarray(frames[i])),
+                o3d.geometry.Image(depth.astype(np.float32)), depth_scale=1.0,
+                depth_trunc=options.max_depth_frac * median, convert_rgb_to_intensity=False)
+            volume.integrate(rgbd, intrinsic, np.linalg.inv(world_from_cam[i]))
+        if (i + 1) % chunk == 0 or i == t - 1:
+            cloud = volume.extract_point_cloud()
+            if chunk < t and len(cloud.points):  # overlapping chunks: kept small, merged
+                cloud = cloud.voxel_down_sample(voxel)  # by the caller's clean_cloud
+            points.append(np.asarray(cloud.points).reshape(-1, 3))
+            colors.append(np.asarray(cloud.colors).reshape(-1, 3))
+            volume = None
+    return np.concatenate(points), np.concatenate(colors)
 
 
 def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,

@@ -3,7 +3,8 @@
 Parameters: per free frame a rotation increment d_i (R_i = exp(d_i) R0_i, radians) and the
 cam_from_world translation t_i; per point its world position X_j; optionally the shared
 focal length f (fx = f, fy = f * fy0 / fx0) and the SIMPLE_RADIAL coefficient k1. The
-reference frame's pose is held fixed (the scale gauge stays free: the trust region copes).
+reference frame's pose is held fixed and one translation coordinate of the frame farthest
+from it by a stiff prior (the scale gauge, `scale_anchor`).
 
 Per observation o of point j in frame i the reprojection error, in pixels, is
 e_o = sqrt(w_o) * (pi(R_i X_j + t_i) - x_o) with
@@ -53,8 +54,8 @@ from sfm.scene import Camera, Observations
 from sfm.schur import SchurPreconditioner
 
 __all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
-           "BAProblem", "bundle_adjust", "robust_cost", "loss_ratio", "block_jacobi",
-           "principal_point_std_px"]
+           "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
+           "block_jacobi", "principal_point_std_px"]
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +83,8 @@ class BundleAdjustmentOptions:
     principal_point_prior_xy: tuple[float, float] | None = None
     #: hold every translation fixed (pure rotation: points act as directions)
     fix_translations: bool = False
+    #: fix the scale gauge (see `scale_anchor`)
+    fix_scale: bool = True
     #: residual evaluations per round (least_squares max_nfev; with 'schur', steps)
     max_iterations: int = 50
     function_tolerance: float = 1e-8
@@ -198,6 +201,9 @@ class BAProblem:
         tracks: [P] point indices in the problem.
         camera: initial camera; refine_focal / refine_k1 / fix_translations as in the options.
         loss, loss_scale_px: per-observation robust loss (see the module docstring).
+        scale_anchor: (frame, axis, value, sensitivity): hold t[frame, axis] at value with
+            a stiff prior (weight 1e3 loss_scale_px / sensitivity, sensitivity = the
+            coordinate's derivative along the scale gauge), see `scale_anchor`.
     The parameter vector is [d (3F'), t (3F'), X (3P), f?, k1?, cx?, cy?] with F' = free
     frames.
     """
@@ -206,7 +212,8 @@ class BAProblem:
                  tracks: np.ndarray, camera: Camera, refine_focal: bool, refine_k1: bool,
                  fix_translations: bool = False, loss: str = "linear",
                  loss_scale_px: float = 1.0, refine_principal_point: bool = False,
-                 principal_point_prior: float | tuple[float, float] = 0.0):
+                 principal_point_prior: float | tuple[float, float] = 0.0,
+                 scale_anchor: tuple[int, int, float, float] | None = None):
         if loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
         self.loss = loss
@@ -245,6 +252,12 @@ class BAProblem:
         self.off_c = self.off_k + (1 if refine_k1 else 0)
         self.n_params = self.off_c + (2 if refine_principal_point else 0)
         self.sqrt_w = np.sqrt(obs.weight)
+        # scale gauge: one translation coordinate of one free frame held by a stiff prior
+        self.anchor_col, self.anchor_value, self.anchor_weight = -1, 0.0, 0.0
+        if scale_anchor is not None and self.n_trans and self.frame_col[scale_anchor[0]] >= 0:
+            frame, axis, self.anchor_value, sensitivity = scale_anchor
+            self.anchor_col = self.off_t + 3 * int(self.frame_col[frame]) + int(axis)
+            self.anchor_weight = 1e3 * self.loss_scale_px / max(abs(sensitivity), 1e-12)
         self._build_pattern()
 
     # --- parameter vector -------------------------------------------------------------
@@ -331,6 +344,10 @@ class BAProblem:
         if self.n_prior:  # prior rows after the observations' rows
             rows.append(2 * M + np.arange(2))
             cols.append(self.off_c + np.arange(2))
+        if self.anchor_col >= 0:
+            self.n_prior += 1
+            rows.append(np.array([2 * M + self.n_prior - 1]))
+            cols.append(np.array([self.anchor_col]))
         rows = np.concatenate(rows)
         cols = np.concatenate(cols)
         nnz = rows.size
@@ -373,9 +390,11 @@ class BAProblem:
         e = self.errors(x, t0)
         phi, _, _ = self._robust(e)
         r = (phi[:, None] * e).ravel()
-        if self.n_prior:
+        if (self.pp_weight > 0).all():
             prior = self.pp_weight * (np.array(self.principal_point(x)) - self.pp0)
             r = np.concatenate([r, prior])
+        if self.anchor_col >= 0:
+            r = np.append(r, self.anchor_weight * (x[self.anchor_col] - self.anchor_value))
         return r
 
     def jacobian(self, x: np.ndarray, t0: np.ndarray) -> csr_matrix:
@@ -431,8 +450,10 @@ class BAProblem:
             if self.refine_pp:
                 parts += [Gw[:, axis, 0], Gw[:, axis, 1]]
             per_axis += parts
-        if self.n_prior:
+        if (self.pp_weight > 0).all():
             per_axis.append(np.array(self.pp_weight, dtype=np.float64))
+        if self.anchor_col >= 0:
+            per_axis.append(np.array([self.anchor_weight]))
         data = np.concatenate(per_axis)
         return csr_matrix((data[self._perm], self._indices, self._indptr),
                           shape=(2 * M + self.n_prior, self.n_params))
@@ -483,6 +504,37 @@ def block_jacobi(J: csr_matrix, prob: BAProblem) -> csr_matrix:
     n = prob.n_params
     return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                       shape=(n, n))
+
+
+def scale_anchor(R: np.ndarray, t: np.ndarray, frames: np.ndarray, root: int
+                 ) -> tuple[int, int, float, float] | None:
+    """(frame, axis, value, sensitivity) fixing BA's scale gauge, or None.
+
+    With the root pose fixed, scaling the scene about the root's centre c_r by s moves
+    camera k's translation t_k = -R_k c_k along -R_k (c_k - c_r). Holding the coordinate
+    of the frame farthest from the root that moves most with s fixes the scale, as
+    COLMAP fixes one coordinate of a second camera; without it BA can shrink the whole
+    scene towards the root on degenerate tracks (seen on a real clip: points and cameras
+    within 1e-13 of each other, passing as a trajectory).
+
+    Args:
+        R, t: [T, 3, 3], [T, 3] cam_from_world. frames: [F] frames in the problem.
+        root: the fixed frame.
+    Returns:
+        The anchor, or None when no frame is away from the root.
+    """
+    free = np.array([f for f in frames if f != root], np.int64)
+    if free.size == 0:
+        return None
+    c = -np.einsum("fji,fj->fi", R[free], t[free])
+    c_root = -R[root].T @ t[root]
+    away = np.linalg.norm(c - c_root, axis=1)
+    k = int(np.argmax(away))
+    if not away[k] > 0:
+        return None
+    sens = -R[free[k]] @ (c[k] - c_root)
+    axis = int(np.argmax(np.abs(sens)))
+    return int(free[k]), axis, float(t[free[k], axis]), float(sens[axis])
 
 
 def bundle_adjust(
@@ -544,9 +596,11 @@ def bundle_adjust(
         frames = np.unique(np.r_[sub.frame, root])
         tracks = np.unique(sub.track)
         t_start = time.perf_counter()
+        anchor = (scale_anchor(R, t, frames, root)
+                  if opts.fix_scale and not opts.fix_translations else None)
         prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
                          opts.fix_translations, opts.loss, opts.loss_scale_px,
-                         opts.refine_principal_point, _pp_prior(opts))
+                         opts.refine_principal_point, _pp_prior(opts), anchor)
         x_ref = prob.pack(t, X, cam)
         t_fixed = t
         x, res, nfev = _solve(prob, x_ref, t_fixed, opts, callback)

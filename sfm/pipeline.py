@@ -121,13 +121,12 @@ class PipelineOptions:
     global_positioning: GlobalPositioningOptions = field(
         default_factory=GlobalPositioningOptions)
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
-    #: widest-ray angle the points entering BA need (stage 5; the final triangulation
-    #: keeps `triangulation.min_tri_angle_deg` for the reported points). Lower than the
-    #: reported points' threshold: on orbits and distant scenes most true points have
-    #: 0.5-1.5 deg, and a 1 deg cut keeps only the points that a too short focal spreads
-    #: out (eval clip 2 with the true intrinsics: ATE 1.34 % of the path at 1 deg, 0.59 %
-    #: at 0.25 deg); BA's robust loss copes with the poorly constrained depths.
-    ba_min_tri_angle_deg: float = 0.25
+    #: widest-ray angle the points entering BA need (stage 5; the final triangulation uses
+    #: `triangulation.min_tri_angle_deg`). Measured both ways: 0.25 deg brings eval clip 2
+    #: (orbit) with the true intrinsics from ATE 1.34 % to 0.59 % of the path, but on the
+    #: demo clip's LK tracks (forward motion, self-calibrated) the far, low-parallax points
+    #: drag BA away: ATE 1.1 % -> 24.9 %. Hence 1 deg.
+    ba_min_tri_angle_deg: float = 1.0
     bundle_adjustment: BundleAdjustmentOptions = field(default_factory=BundleAdjustmentOptions)
     #: after BA: tracks whose residuals fail a chi-square test are dropped and BA re-runs
     track_rejection: TrackRejectionOptions = field(default_factory=TrackRejectionOptions)
@@ -150,6 +149,12 @@ class PipelineOptions:
     max_principal_point_std_px: float = 2.0
     #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
     #: again with the refined focal (at most max_calibration_passes passes in all)
+    #: self-calibrated focal: BA with the focal held and the track rejection run first,
+    #: then BA with the focal free on the remaining tracks. Off: on the demo clip's LK
+    #: tracks it halves the ATE (1.1 % -> 0.59 %), but on GT tracks with mislabels the
+    #: rejection at a still imperfect focal drops true static tracks (eval clip 3: 82/119
+    #: frames registered instead of 119/119; clip 7 focal -2.4 % instead of -1.1 %)
+    clean_before_focal: bool = False
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
     #: stages to skip, from SKIPPABLE_STAGES
@@ -346,6 +351,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                                "on one rigid scene")
             if not posed[root]:  # positioning gave up on the root: BA's gauge moves on
                 root = int(np.flatnonzero(posed)[0])
+            _check_positioning(R, t, points, obs)
 
         # 5. triangulation
         with run.stage("triangulation"):
@@ -362,6 +368,19 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
         with run.stage("bundle_adjustment"):
             if "bundle_adjustment" not in run.skip:
                 ba_opts = _ba_options(opts, given)
+                if opts.clean_before_focal and ba_opts.refine_focal and given is None:
+                    # the focal's BA cost is flat on forward and orbit motion: a few
+                    # outlier tracks (movers labelled static) then drag it far from the
+                    # self-calibration. Drop them with the focal held first.
+                    held = replace(ba_opts, refine_focal=False, refine_principal_point=False)
+                    pre = bundle_adjust(R, t, points, camera, ba_obs, root, held,
+                                        callback=lambda: run.report(0.5))
+                    pre, dropped = _reject_tracks(pre, ba_obs, root, N, held,
+                                                  opts.track_rejection,
+                                                  lambda: run.report(0.5))
+                    rejected |= dropped
+                    ba_obs = ba_obs.subset(pre.obs_inlier)
+                    R, t, points = pre.R, pre.t, pre.points
                 ba = bundle_adjust(R, t, points, camera, ba_obs, root, ba_opts,
                                    callback=lambda: run.report(0.5))
                 ba, ba_opts = _check_principal_point(ba, ba_obs, root, ba_opts, opts, stats,
@@ -438,6 +457,36 @@ def _check_not_collapsed(cam_from_world: np.ndarray, points: np.ndarray) -> None
         raise SfmError(f"the camera path collapsed to a point (spread {spread:.2g} vs point "
                        f"distance {distance:.2g}): the tracks do not constrain the camera "
                        "translation; no trajectory is reported")
+
+
+#: median observation depth / camera path extent below which positioning has collapsed
+POSITIONING_COLLAPSE_RATIO = 0.01
+
+
+def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
+                       obs: Observations) -> None:
+    """Raise SfmError when global positioning put the points onto the cameras.
+
+    The homogeneous positioning system has a near-trivial solution when the tracks hardly
+    constrain translation: a few cameras carry the unit norm and every point sits next to
+    its cameras (a real clip: path extent 0.6, median point distance 0.004). BA cannot
+    leave it, and its output would pass as a trajectory.
+
+    Args: R, t [T, 3, 3], [T, 3] cam_from_world (NaN: not positioned); points [N, 3];
+        obs: the positioned observations.
+    """
+    posed = np.isfinite(t).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+    ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1)
+    if posed.sum() < 2 or not ok.any():
+        return
+    centres = -np.einsum("tji,tj->ti", R[posed], t[posed])
+    extent = float(np.ptp(centres, axis=0).max())
+    xc = np.einsum("mij,mj->mi", R[obs.frame[ok]], points[obs.track[ok]]) + t[obs.frame[ok]]
+    depth = float(np.median(np.abs(xc[:, 2])))
+    if extent > 0 and depth < POSITIONING_COLLAPSE_RATIO * extent:
+        raise SfmError(f"global positioning collapsed (median point depth {depth:.2g} for a "
+                       f"camera path of {extent:.2g}): the static tracks do not constrain "
+                       "the camera translation; no trajectory is reported")
 
 
 def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,

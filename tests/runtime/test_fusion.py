@@ -51,9 +51,11 @@ def test_backproject_inverts_projection(clip):
     np.testing.assert_allclose(proj[:, :2] / proj[:, 2:], pixels, atol=1e-6)
 
 
-def test_fused_static_cloud_lies_on_the_true_surface(clip):
+@pytest.mark.parametrize("chunk_frames", [0, 4])
+def test_fused_static_cloud_lies_on_the_true_surface(clip, chunk_frames):
     static = ~clip.masks
-    points, colors = fuse_static(clip.frames, clip.depth, static, clip.K, clip.world_from_cam)
+    points, colors = fuse_static(clip.frames, clip.depth, static, clip.K, clip.world_from_cam,
+                                 FusionOptions(chunk_frames=chunk_frames))
     median_depth = float(np.median(clip.depth))
     points, colors = clean_cloud(points, colors, 0.005 * median_depth)
     assert len(points) > 2000 and colors.shape == points.shape
@@ -113,3 +115,5 @@ def test_fusion_options_are_checked():
         FusionOptions(voxel_frac=0)
     with pytest.raises(ValueError, match="edge_rel"):
         FusionOptions(edge_rel=-1)
+    with pytest.raises(ValueError, match="chunk_frames"):
+        FusionOptions(chunk_frames=-1)

@@ -10,6 +10,7 @@ from sfm.bundle_adjustment import (
     bundle_adjust,
     loss_ratio,
     robust_cost,
+    scale_anchor,
 )
 from sfm.geometry import invert_poses, so3_exp
 from sfm.inputs import prepare_tracks
@@ -87,6 +88,30 @@ def test_ba_recovers_perturbed_noiseless_scene():
         1))
     rot, cmax, _ = pose_errors(world_from_cam, clip.world_from_cam)
     assert rot < 1e-5 and cmax < 1e-6
+
+
+def test_scale_anchor_holds_the_scale_gauge():
+    clip, R, t, X, ts = _scene(2, frames=12, tracks=120)
+    centres = -np.einsum("fji,fj->fi", R, t)
+    frame, axis, value, sens = scale_anchor(R, t, np.arange(12), 0)
+    assert frame == int(np.argmax(np.linalg.norm(centres - centres[0], axis=1)))
+    assert value == t[frame, axis] and abs(sens) > 0
+    # the sensitivity is the derivative of t[frame, axis] along the scale gauge
+    s = 1.001
+    c_scaled = centres[0] + s * (centres[frame] - centres[0])
+    assert -(R[frame] @ c_scaled)[axis] - value == pytest.approx((s - 1) * sens, rel=1e-6)
+    assert scale_anchor(R, t, np.array([0]), 0) is None
+    rng = np.random.default_rng(4)
+    t0 = t + rng.normal(0, 0.01, t.shape)
+    t0[0] = t[0]
+    X0 = X + rng.normal(0, 0.02, X.shape)
+    cam = Camera.centred(clip.width, clip.height, clip.K[0, 0])
+    res = bundle_adjust(R, t0, X0, cam, ts.observations(), 0,
+                        BundleAdjustmentOptions(loss="linear", num_rounds=1))
+    _, axis0, value0, _ = scale_anchor(R, t0, np.arange(12), 0)
+    frame0 = scale_anchor(R, t0, np.arange(12), 0)[0]
+    assert res.t[frame0, axis0] == pytest.approx(value0, rel=1e-5)
+    assert res.final_cost < 1e-6 * res.initial_cost
 
 
 def test_ba_drops_outlier_observations():

@@ -131,3 +131,18 @@ def test_bad_input_errors():
 def test_options_round_trip_to_dict():
     d = PipelineOptions().to_dict()
     assert d["bundle_adjustment"]["loss"] == "huber" and "view_graph" in d
+
+
+def test_collapsed_positioning_is_refused():
+    from sfm.errors import SfmError
+    from sfm.pipeline import _check_positioning
+    from sfm.scene import Observations
+
+    R = np.tile(np.eye(3), (3, 1, 1))
+    t = np.array([[0.0, 0, 0], [-1.0, 0, 0], [-2.0, 0, 0]])  # centres 0, 1, 2 on x
+    obs = Observations(np.array([0, 0, 1]), np.array([0, 1, 2]), np.zeros((3, 2)), np.ones(3))
+    far = np.array([[0.5, 0.0, 5.0], [1.5, 0.0, 4.0]])
+    _check_positioning(R, t, far, obs)  # points 4-5 deep for a path of 2: fine
+    near = np.array([[0.0, 0.0, 1e-4], [2.0, 0.0, 1e-4]])  # points on the cameras
+    with pytest.raises(SfmError, match="positioning collapsed"):
+        _check_positioning(R, t, near, obs)
