@@ -212,17 +212,24 @@ class Pipeline:
         tracker = self.tracker(read_size)
         work_size = tuple(tracker.input_size)
         depth = self.depth_provider()
-        work_frames: list[np.ndarray] = []
-        depths: list[np.ndarray] = []
+        # filled in place, one frame at a time: lists plus a final np.stack would hold
+        # every frame twice at the peak (1,000 frames of 480x360: 0.5 GB each time)
+        store: dict[str, np.ndarray] = {}
+        received = [0]
         preview: list[np.ndarray] = []
         bar = tqdm(total=T, desc="track", unit="frame", disable=not progress, leave=False)
 
         def on_frame(t: int, frame: np.ndarray, small: np.ndarray) -> None:
-            work_frames.append(small)
+            if "work" not in store:
+                store["work"] = np.empty((T,) + small.shape, np.uint8)
+            store["work"][t] = small
+            received[0] = t + 1
             d = depth.predict(frame)
             if d is not None:
-                depths.append(cv2.resize(d.astype(np.float32), work_size,
-                                         interpolation=cv2.INTER_AREA).astype(np.float16))
+                if "depth" not in store:
+                    store["depth"] = np.empty((T,) + small.shape[:2], np.float16)
+                store["depth"][t] = cv2.resize(d.astype(np.float32), work_size,
+                                               interpolation=cv2.INTER_AREA)
             if t == T // 2:
                 preview.append(frame.copy())
             bar.update(1)
@@ -238,8 +245,9 @@ class Pipeline:
         if stream.tracks.shape[0] < 8:
             raise InputError(f"{name}: almost nothing to track ({stream.tracks.shape[0]} points "
                              "found): the frames look untextured or blank")
-        work = np.stack(work_frames)  # [T, h, w, 3]
-        depth_maps = np.stack(depths).astype(np.float32) if depths else None
+        n = received[0]
+        work = store["work"][:n]  # [T, h, w, 3]
+        depth_maps = store.pop("depth")[:n].astype(np.float32) if "depth" in store else None
         tracks_work = _scale_xy(stream.tracks, read_size, work_size)  # [N, T, 2]
 
         start = time.perf_counter()
