@@ -145,6 +145,7 @@ def global_positioning(
     X = np.zeros((n_pts, 3))
     err = np.zeros(M)
     robust = np.ones(M)
+    t_prev, X_prev = t, X
     for it in range(opts.num_iterations):
         V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
         tr_V = np.trace(V, axis1=1, axis2=2)
@@ -187,8 +188,15 @@ def global_positioning(
         if np.sum(np.sign(z)) < 0:  # the eigenvector's sign: points in front of the cameras
             t, X, z = -t, -X, -z
         # report in a scale with mean absolute depth one
-        scale = np.mean(np.abs(z))
+        scale = float(np.mean(np.abs(z)))
+        if not (np.isfinite(scale) and scale > 1e-300):
+            # every point on its cameras: the system's trivial solution; keep the previous
+            # iterate (the caller checks it, see sfm.pipeline._check_positioning)
+            logger.debug("positioning iter %d: all depths zero, stopping", it)
+            t, X = t_prev, X_prev
+            break
         t, X, z = t / scale, X / scale, z / scale
+        t_prev, X_prev = t, X
         x_cam = np.einsum("mij,mj->mi", Ro, X[jj]) + t[fr]
         with np.errstate(divide="ignore", invalid="ignore"):
             err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)

@@ -43,7 +43,7 @@ from sfm.bundle_adjustment import (
 from sfm.errors import SfmCancelled, SfmError
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
-from sfm.global_positioning import GlobalPositioningOptions, global_positioning
+from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
 from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
@@ -341,7 +341,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             selected = select_tracks(usable, ratio, opts.track_selection)
             stats["num_selected_tracks"] = int(selected.sum())
             obs = ts.observations(usable & selected[:, None])
-            pos = global_positioning(R, camera.K, obs, N, root, opts.global_positioning)
+            pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
             t = pos.t
             R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
             points = pos.points
@@ -351,7 +351,6 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                                "on one rigid scene")
             if not posed[root]:  # positioning gave up on the root: BA's gauge moves on
                 root = int(np.flatnonzero(posed)[0])
-            _check_positioning(R, t, points, obs)
 
         # 5. triangulation
         with run.stage("triangulation"):
@@ -463,6 +462,36 @@ def _check_not_collapsed(cam_from_world: np.ndarray, points: np.ndarray) -> None
 POSITIONING_COLLAPSE_RATIO = 0.01
 
 
+def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int,
+              opts: GlobalPositioningOptions, max_retries: int = 2
+              ) -> tuple[PositioningResult, np.ndarray, Observations]:
+    """Global positioning; where it collapses (`_check_positioning`), the frames whose
+    observations it mostly rejected are left out and it runs again (they are the ones
+    carrying the norm of the collapsed solution). Returns the result and the rotations
+    and observations it used (left-out frames: NaN rotation, no observations)."""
+    for attempt in range(max_retries + 1):
+        pos = global_positioning(R, K, obs, N, root, opts)
+        try:
+            _check_positioning(R, pos.t, pos.points, obs)
+            return pos, R, obs
+        except SfmError:
+            if attempt == max_retries:
+                raise
+        T = R.shape[0]
+        count = np.bincount(obs.frame, minlength=T)
+        support = np.bincount(obs.frame, weights=pos.weight, minlength=T)
+        weak = np.isfinite(pos.t).all(axis=1) & (support < 0.5 * count)
+        weak[root] = False
+        if not weak.any():
+            raise SfmError("global positioning collapsed and no frame could be left out: the "
+                           "static tracks do not constrain the camera translation")
+        logger.info("positioning collapsed: leaving out %d weakly supported frames",
+                    int(weak.sum()))
+        R = np.where(weak[:, None, None], np.nan, R)
+        obs = obs.subset(~weak[obs.frame])
+    raise AssertionError("unreachable")
+
+
 def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
                        obs: Observations) -> None:
     """Raise SfmError when global positioning put the points onto the cameras.
@@ -478,12 +507,12 @@ def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
     posed = np.isfinite(t).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
     ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1)
     if posed.sum() < 2 or not ok.any():
-        return
+        return  # nothing positioned: the caller says so
     centres = -np.einsum("tji,tj->ti", R[posed], t[posed])
     extent = float(np.ptp(centres, axis=0).max())
     xc = np.einsum("mij,mj->mi", R[obs.frame[ok]], points[obs.track[ok]]) + t[obs.frame[ok]]
     depth = float(np.median(np.abs(xc[:, 2])))
-    if extent > 0 and depth < POSITIONING_COLLAPSE_RATIO * extent:
+    if not depth >= POSITIONING_COLLAPSE_RATIO * extent or extent <= 0:
         raise SfmError(f"global positioning collapsed (median point depth {depth:.2g} for a "
                        f"camera path of {extent:.2g}): the static tracks do not constrain "
                        "the camera translation; no trajectory is reported")
