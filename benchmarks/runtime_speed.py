@@ -13,14 +13,21 @@ the same numpy inputs through the `TrackerBackend` methods (`models.predictor.To
 alike) and the table gives the median and the fastest of the repeats, plus the largest
 |onnx - torch| of the outputs.
 
-The end-to-end rows (datap-run vs COLMAP global wall time and peak memory) come from
-`pipeline_rows` below, a placeholder until the pipeline lands.
+With --pipeline-clips N, datap-run (default settings, a child process, its own peak
+RSS from os.wait4) and COLMAP's global mapper (pycolmap; features, matching and mapping)
+run on the same N generated 48-frame 320x240 clips; --memory-video adds one long video
+(the issue's 1,000 frames of 640x480) for the peak memory.
+
+    python benchmarks/runtime_speed.py --skip-tracker --pipeline-clips 4 \
+        --memory-video long.mp4 --json benchmarks/results/runtime_pipeline.json
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -114,17 +121,49 @@ def tracker_rows(checkpoint: Path, model_dir: Path | None, threads: int, repeats
     return rows
 
 
-def pipeline_rows(args: argparse.Namespace) -> list[dict]:
-    """End-to-end rows: datap-run vs COLMAP global wall time and peak memory.
+def run_datap(source: Path, out_dir: Path, extra: list[str]) -> dict:
+    """datap-run on one clip in a child process: wall s, its peak RSS (MB), exit code."""
+    cmd = [sys.executable, "-c", "from runtime.cli import main; raise SystemExit(main())",
+           str(source), "-o", str(out_dir), "--quiet", *extra]
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stderr = proc.stderr.read() if proc.stderr else ""
+    _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not all children's
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - start
+    row = dict(wall_s=wall, peak_mb=usage.ru_maxrss / 1024, exit_code=proc.returncode)
+    if proc.returncode != 0:
+        row["note"] = stderr.strip().splitlines()[-1][:200] if stderr.strip() else "failed"
+    return row
 
-    ==== PLACEHOLDER (lead): add the datap-run vs COLMAP (global mapper) rows here once the
-    pipeline lands; return dicts with keys of PIPELINE_COLUMNS. Empty until then. ====
-    """
-    return []
+
+def pipeline_rows(args: argparse.Namespace) -> list[dict]:
+    """End-to-end rows: datap-run (default settings) vs COLMAP's global mapper, wall time
+    on the same frames, and datap-run's peak memory; plus one long video when given."""
+    rows: list[dict] = []
+    work = Path(args.pipeline_work)
+    if args.pipeline_clips:
+        from benchmarks.end_to_end import generated_clips, run_colmap_both
+
+        for clip in generated_clips(args.pipeline_clips, 48, work):
+            ours = run_datap(clip.frames_dir, work / "datap" / clip.name,
+                             ["--fps", str(clip.fps)])
+            rows.append(dict(system="datap-run", clip=clip.name, **ours))
+            shutil.rmtree(work / "colmap" / clip.name, ignore_errors=True)
+            peer = run_colmap_both(clip, work / "colmap" / clip.name, ["colmap_global"])[0]
+            rows.append(dict(system="COLMAP global", clip=clip.name, wall_s=peer["wall_s"],
+                             peak_mb=float("nan"), note=peer.get("status", "")))
+            print(f"{clip.name}: datap-run {ours['wall_s']:.1f} s, COLMAP global "
+                  f"{peer['wall_s']:.1f} s", flush=True)
+    if args.memory_video is not None:
+        ours = run_datap(Path(args.memory_video), work / "datap" / "memory_video", [])
+        rows.append(dict(system="datap-run", clip=Path(args.memory_video).name, **ours))
+    return rows
 
 
 PIPELINE_COLUMNS = [("system", "system", ""), ("clip", "clip", ""),
-                    ("wall_s", "wall s", ".1f"), ("peak_mb", "peak memory MB", ".0f")]
+                    ("wall_s", "wall s", ".1f"), ("peak_mb", "peak memory MB", ".0f"),
+                    ("exit_code", "exit", ""), ("note", "note", "")]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,6 +179,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1_000_000_001, help="generated clip")
     parser.add_argument("--json", type=Path,
                         default=ROOT / "benchmarks" / "results" / "runtime_speed.json")
+    parser.add_argument("--skip-tracker", action="store_true",
+                        help="only the end-to-end rows")
+    parser.add_argument("--pipeline-clips", type=int, default=0,
+                        help="generated 48-frame 320x240 clips for datap-run vs COLMAP global")
+    parser.add_argument("--memory-video", type=Path, default=None,
+                        help="a long video for datap-run's peak memory (e.g. 1,000 frames "
+                             "of 640x480)")
+    parser.add_argument("--pipeline-work", type=Path, default=ROOT / "runs" / "runtime_speed")
     args = parser.parse_args(argv)
     import cv2
     import onnxruntime
@@ -155,11 +202,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.checkpoint}; the two backends run different weights", file=sys.stderr)
     load_before = os.getloadavg()
     rows = []
-    for threads in args.threads:
+    for threads in [] if args.skip_tracker else args.threads:
         rows += tracker_rows(args.checkpoint, args.models, threads, args.repeats, args.tracks,
                              args.seed)
     load_after = os.getloadavg()
-    print(format_table(rows, COLUMNS))
+    if rows:
+        print(format_table(rows, COLUMNS))
     print(f"load average (1 min) before / after: {load_before[0]:.1f} / {load_after[0]:.1f} "
           f"on {os.cpu_count()} CPUs")
     pipeline = pipeline_rows(args)

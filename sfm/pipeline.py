@@ -482,9 +482,11 @@ def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int
         support = np.bincount(obs.frame, weights=pos.weight, minlength=T)
         weak = np.isfinite(pos.t).all(axis=1) & (support < 0.5 * count)
         weak[root] = False
-        if not weak.any():
-            raise SfmError("global positioning collapsed and no frame could be left out: the "
-                           "static tracks do not constrain the camera translation")
+        positioned = int(np.isfinite(pos.t).all(axis=1).sum())
+        if not weak.any() or positioned - int(weak.sum()) < max(3, positioned // 2):
+            raise SfmError(f"global positioning collapsed ({int(weak.sum())} of {positioned} "
+                           "frames weakly supported): the static tracks do not constrain the "
+                           "camera translation; no trajectory is reported")
         logger.info("positioning collapsed: leaving out %d weakly supported frames",
                     int(weak.sum()))
         R = np.where(weak[:, None, None], np.nan, R)
