@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["SfmError", "SfmInputError", "SfmCancelled"]
+__all__ = ["SfmError", "SfmInputError", "SfmCancelled", "PositioningCollapsed"]
 
 
 class SfmError(Exception):
@@ -15,3 +15,7 @@ class SfmInputError(SfmError, ValueError):
 
 class SfmCancelled(SfmError):
     """The progress callback asked the run to stop."""
+
+
+class PositioningCollapsed(SfmError):
+    """Global positioning found no translation the tracks support (points on the cameras)."""

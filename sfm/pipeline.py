@@ -40,7 +40,7 @@ from sfm.bundle_adjustment import (
     bundle_adjust,
     principal_point_std_px,
 )
-from sfm.errors import SfmCancelled, SfmError
+from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
@@ -341,7 +341,15 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             selected = select_tracks(usable, ratio, opts.track_selection)
             stats["num_selected_tracks"] = int(selected.sum())
             obs = ts.observations(usable & selected[:, None])
-            pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
+            try:
+                pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
+            except PositioningCollapsed as err:
+                # the translation is not observable after all: the rotation-only result,
+                # flagged, rather than a failure or an invented path
+                logger.info("%s: falling back to rotations only", err)
+                stats["positioning_collapsed"] = str(err)
+                return _rotation_result(ts, static, camera, focal_source, given, R, graph,
+                                        run, stats, opts)
             t = pos.t
             R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
             points = pos.points
@@ -474,7 +482,7 @@ def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int
         try:
             _check_positioning(R, pos.t, pos.points, obs)
             return pos, R, obs
-        except SfmError:
+        except PositioningCollapsed:
             if attempt == max_retries:
                 raise
         T = R.shape[0]
@@ -484,9 +492,10 @@ def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int
         weak[root] = False
         positioned = int(np.isfinite(pos.t).all(axis=1).sum())
         if not weak.any() or positioned - int(weak.sum()) < max(3, positioned // 2):
-            raise SfmError(f"global positioning collapsed ({int(weak.sum())} of {positioned} "
-                           "frames weakly supported): the static tracks do not constrain the "
-                           "camera translation; no trajectory is reported")
+            raise PositioningCollapsed(
+                f"global positioning collapsed ({int(weak.sum())} of {positioned} frames "
+                "weakly supported): the static tracks do not constrain the camera "
+                "translation; no trajectory is reported")
         logger.info("positioning collapsed: leaving out %d weakly supported frames",
                     int(weak.sum()))
         R = np.where(weak[:, None, None], np.nan, R)
@@ -514,10 +523,15 @@ def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
     extent = float(np.ptp(centres, axis=0).max())
     xc = np.einsum("mij,mj->mi", R[obs.frame[ok]], points[obs.track[ok]]) + t[obs.frame[ok]]
     depth = float(np.median(np.abs(xc[:, 2])))
-    if not depth >= POSITIONING_COLLAPSE_RATIO * extent or extent <= 0:
-        raise SfmError(f"global positioning collapsed (median point depth {depth:.2g} for a "
-                       f"camera path of {extent:.2g}): the static tracks do not constrain "
-                       "the camera translation; no trajectory is reported")
+    # a few far points can carry the scale while the rest sit on the cameras: the median
+    # depth then is a tiny fraction of the mean (a real clip: 1e-10 of it)
+    mean_depth = float(np.mean(np.abs(xc[:, 2])))
+    if (not depth >= POSITIONING_COLLAPSE_RATIO * extent or extent <= 0
+            or not depth >= 1e-3 * mean_depth):
+        raise PositioningCollapsed(
+            f"global positioning collapsed (median point depth {depth:.2g} for a camera path "
+            f"of {extent:.2g}): the static tracks do not constrain the camera translation; "
+            "no trajectory is reported")
 
 
 def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
@@ -678,10 +692,12 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[posed] = poses_from_rt(R[posed], np.zeros((int(posed.sum()), 3)))
     stats["num_registered"] = int(posed.sum())
-    message = (f"pure rotation: only {stats['num_parallax_pairs']} of "
-               f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax; "
-               f"rotations and f = {camera.fx:.1f} px ({focal_source}), camera centres left at "
-               "the origin, no 3D points")
+    why = (f"only {stats['num_parallax_pairs']} of "
+           f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax")
+    if "positioning_collapsed" in stats:
+        why = "the static tracks do not constrain the camera translation (positioning collapsed)"
+    message = (f"pure rotation: {why}; rotations and f = {camera.fx:.1f} px ({focal_source}), "
+               "camera centres left at the origin, no 3D points")
     logger.warning(message)
     return Reconstruction(cam_from_world=cam_from_world, camera=camera, points=points,
                           point_inlier=inl, point_error_px=err, observation_inlier=obs_inl,

@@ -134,7 +134,7 @@ def test_options_round_trip_to_dict():
 
 
 def test_collapsed_positioning_is_refused():
-    from sfm.errors import SfmError
+    from sfm.errors import PositioningCollapsed
     from sfm.pipeline import _check_positioning
     from sfm.scene import Observations
 
@@ -144,5 +144,14 @@ def test_collapsed_positioning_is_refused():
     far = np.array([[0.5, 0.0, 5.0], [1.5, 0.0, 4.0]])
     _check_positioning(R, t, far, obs)  # points 4-5 deep for a path of 2: fine
     near = np.array([[0.0, 0.0, 1e-4], [2.0, 0.0, 1e-4]])  # points on the cameras
-    with pytest.raises(SfmError, match="positioning collapsed"):
+    with pytest.raises(PositioningCollapsed, match="positioning collapsed"):
         _check_positioning(R, t, near, obs)
+    # a far point carries the scale while the rest sit on the (nearly coincident) cameras:
+    # depth vs path length alone would pass it
+    t_small = 1e-6 * t
+    far_and_near = np.array([[0.0, 0.0, 5e4], [1e-6, 0.0, 1e-4]])
+    obs3 = Observations(np.array([0, 1, 1, 1]), np.array([0, 0, 1, 2]), np.zeros((4, 2)),
+                        np.ones(4))
+    _check_positioning(R, t_small, np.array([[0.0, 0.0, 2e-4], [1e-6, 0.0, 1e-4]]), obs3)
+    with pytest.raises(PositioningCollapsed):
+        _check_positioning(R, t_small, far_and_near, obs3)
