@@ -51,7 +51,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 
 from sfm.geometry import skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
-from sfm.schur import SchurPreconditioner
+from sfm.schur import ColumnSplit, SchurPreconditioner
 
 __all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
            "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
@@ -252,6 +252,7 @@ class BAProblem:
         self.off_c = self.off_k + (1 if refine_k1 else 0)
         self.n_params = self.off_c + (2 if refine_principal_point else 0)
         self.sqrt_w = np.sqrt(obs.weight)
+        self._split: ColumnSplit | None = None
         # scale gauge: one translation coordinate of one free frame held by a stiff prior
         self.anchor_col, self.anchor_value, self.anchor_weight = -1, 0.0, 0.0
         if scale_anchor is not None and self.n_trans and self.frame_col[scale_anchor[0]] >= 0:
@@ -286,6 +287,13 @@ class BAProblem:
     def point_columns(self) -> np.ndarray:
         """[3P] point columns, point by point."""
         return np.arange(self.off_X, self.off_f, dtype=np.int64)
+
+    def schur(self, J: csr_matrix, point_floor: float) -> SchurPreconditioner:
+        """The Schur change of variables at a Jacobian of this problem."""
+        if self._split is None:
+            self._split = ColumnSplit(J, self.camera_columns(), self.point_columns())
+        return SchurPreconditioner(J, self.camera_columns(), self.point_columns(),
+                                   point_floor=point_floor, blocks=self._split(J))
 
     def principal_point(self, x: np.ndarray) -> tuple[float, float]:
         """(cx, cy) at x, pixels."""
@@ -687,8 +695,7 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
     cost = initial_cost = 0.5 * float(r @ r)
     radius, nfev, message = 1.0, 0, "no step taken"
     while nfev < opts.max_iterations:
-        pre = SchurPreconditioner(J, prob.camera_columns(), prob.point_columns(),
-                                  point_floor=opts.schur_point_floor)
+        pre = prob.schur(J, opts.schur_point_floor)
         g_norm = float(np.linalg.norm(pre.from_x_dual(J.T @ r)))
         if g_norm <= opts.gradient_tolerance:
             message = "`gtol` termination condition is satisfied."

@@ -31,7 +31,7 @@ import scipy.linalg
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import LinearOperator
 
-__all__ = ["SchurPreconditioner", "point_blocks", "block_inverse_sqrt"]
+__all__ = ["SchurPreconditioner", "ColumnSplit", "point_blocks", "block_inverse_sqrt"]
 
 
 def point_blocks(J_p: csr_matrix, num_points: int) -> np.ndarray:
@@ -81,16 +81,20 @@ class SchurPreconditioner:
 
     def __init__(self, J: csr_matrix, camera_cols: np.ndarray, point_cols: np.ndarray,
                  damping: float = 1e-9, chunk_entries: int = 2_000_000,
-                 point_floor: float = 1e-10):
-        J = J.tocsc()
+                 point_floor: float = 1e-10,
+                 blocks: tuple[csr_matrix, csr_matrix] | None = None):
         self.n = J.shape[1]
         self.cam_cols = np.asarray(camera_cols, np.int64)
         self.pt_cols = np.asarray(point_cols, np.int64)
         if self.cam_cols.size + self.pt_cols.size != self.n:
             raise ValueError("camera and point columns must partition the parameters")
         nc, P = self.cam_cols.size, self.pt_cols.size // 3
-        J_c = J[:, self.cam_cols].tocsr()
-        J_p = J[:, self.pt_cols].tocsr()
+        if blocks is not None:  # J's columns split already (see ColumnSplit)
+            J_c, J_p = blocks
+        else:
+            Jcsc = J.tocsc()
+            J_c = Jcsc[:, self.cam_cols].tocsr()
+            J_p = Jcsc[:, self.pt_cols].tocsr()
         self.Q_blocks, Hpp_inv = block_inverse_sqrt(point_blocks(J_p, P), point_floor)
         Hpp_inv_sp = _block_diag(Hpp_inv)
         self.Q = _block_diag(self.Q_blocks)
@@ -145,6 +149,30 @@ class SchurPreconditioner:
 
         return LinearOperator(J.shape, matvec=matvec, rmatvec=rmatvec, matmat=matmat,
                               dtype=np.float64)
+
+
+class ColumnSplit:
+    """J[:, cols_a] and J[:, cols_b] of CSR matrices that share one sparsity pattern, by a
+    data permutation computed once (BA's Jacobian keeps its pattern while its values
+    change: slicing columns anew at every step costs a CSC conversion each time)."""
+
+    def __init__(self, J: csr_matrix, cols_a: np.ndarray, cols_b: np.ndarray):
+        probe = csr_matrix((np.arange(1, J.nnz + 1, dtype=np.float64), J.indices, J.indptr),
+                           shape=J.shape)
+        self._indices, self._indptr = J.indices, J.indptr
+        self._parts = []
+        for cols in (cols_a, cols_b):
+            part = probe[:, np.asarray(cols, np.int64)].tocsr()
+            part.sort_indices()
+            self._parts.append((part.data.astype(np.int64) - 1, part.indices.copy(),
+                                part.indptr.copy(), part.shape))
+
+    def __call__(self, J: csr_matrix) -> tuple[csr_matrix, csr_matrix]:
+        """The two column blocks of J (same pattern as at construction)."""
+        if J.indices is not self._indices and not np.array_equal(J.indptr, self._indptr):
+            raise ValueError("ColumnSplit: J's sparsity pattern changed")
+        return tuple(csr_matrix((J.data[perm], idx, ptr), shape=shape)
+                     for perm, idx, ptr, shape in self._parts)
 
 
 def _block_diag(blocks: np.ndarray) -> csr_matrix:

@@ -133,3 +133,20 @@ def test_principal_point_std_matches_the_dense_covariance():
     J = ref.jacobian(ref.pack(t_all, points, cam), t_all).toarray()
     cov = 0.25 * np.linalg.pinv(J.T @ J)  # the scale gauge has no principal point part
     assert np.allclose(std, np.sqrt(np.diag(cov)[-2:]), rtol=1e-4)
+
+
+def test_column_split_matches_slicing():
+    from scipy.sparse import csr_matrix
+
+    from sfm.schur import ColumnSplit
+
+    rng = np.random.default_rng(3)
+    A = csr_matrix(rng.normal(size=(30, 12)) * (rng.random((30, 12)) < 0.3))
+    a, b = np.array([0, 3, 5, 7, 9, 11]), np.array([1, 2, 4, 6, 8, 10])
+    split = ColumnSplit(A, a, b)
+    A2 = A.copy()
+    A2.data = rng.normal(size=A2.nnz)  # same pattern, new values
+    for M in (A, A2):
+        Ma, Mb = split(M)
+        assert np.array_equal(Ma.toarray(), M.toarray()[:, a])
+        assert np.array_equal(Mb.toarray(), M.toarray()[:, b])
