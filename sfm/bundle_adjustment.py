@@ -88,6 +88,11 @@ class BundleAdjustmentOptions:
     #: residual evaluations per round (least_squares max_nfev; with 'schur', steps)
     max_iterations: int = 50
     function_tolerance: float = 1e-8
+    #: 'schur' solver: stop when the last `stall_steps` steps together lowered the cost by
+    #: less than this fraction (real tracks leave a long tail of 0.02 %-steps: poorly
+    #: triangulated points creeping in depth, a focal along a flat valley; 0: off)
+    stall_tolerance: float = 1e-3
+    stall_steps: int = 5
     parameter_tolerance: float = 1e-8
     gradient_tolerance: float = 1e-8
     #: 'lsmr' (iterative, sparse) is the only trust-region solver scipy offers for sparse J
@@ -694,7 +699,13 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
     r = prob.residuals(x, t_fixed)
     cost = initial_cost = 0.5 * float(r @ r)
     radius, nfev, message = 1.0, 0, "no step taken"
+    history = [cost]  # cost after each step (rejected steps repeat it)
     while nfev < opts.max_iterations:
+        k = opts.stall_steps
+        if opts.stall_tolerance > 0 and k > 0 and len(history) > k and (
+                history[-k - 1] - history[-1] <= opts.stall_tolerance * history[-k - 1]):
+            message = f"stalled: cost down less than {opts.stall_tolerance:g} in {k} steps"
+            break
         pre = prob.schur(J, opts.schur_point_floor)
         g_norm = float(np.linalg.norm(pre.from_x_dual(J.T @ r)))
         if g_norm <= opts.gradient_tolerance:
@@ -722,6 +733,7 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
                             gtol=opts.gradient_tolerance, verbose=opts.verbose)
         nfev += 1
         step = pre.to_x(res.x)
+        history.append(min(cost, float(res.cost)))
         if not res.x.any() or float(res.cost) >= cost:
             radius *= 0.25  # rejected: least_squares has already left x where it was
             message = res.message

@@ -85,6 +85,11 @@ class TrackRejectionOptions:
     #: the estimated noise level is never taken below this (noiseless input: residuals at
     #: round-off level are no evidence of motion), pixels
     min_sigma_px: float = 0.1
+    #: at most this fraction of the tested tracks is rejected per call, the lowest p-values
+    #: first: real tracker errors are heavy-tailed, and the Gaussian test would otherwise
+    #: drop half of a real clip's static tracks (teddy: 1,608 of 2,238 in two passes);
+    #: the generator's 10 % mislabelled movers stay within it
+    max_reject_fraction: float = 0.2
 
 
 def noise_sigma_px(error_px: np.ndarray) -> float:
@@ -148,4 +153,15 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
         if not np.isfinite(new_sigma) or abs(new_sigma - sigma) < 1e-3 * sigma:
             break
         sigma = new_sigma
+    tested = int((count >= 2).sum())
+    cap = int(opts.max_reject_fraction * tested)
+    if rejected.sum() > cap:
+        p = np.where(rejected, chi2.sf(sq / sigma**2, dof), np.inf)
+        keep_rejected = np.zeros(num_tracks, bool)
+        # lowest p first; -log p ranks the underflowed zeros by their chi-square excess
+        score = np.where(p > 0, -np.log(np.maximum(p, 1e-300)), np.inf)
+        excess = sq / sigma**2 - dof
+        order = np.lexsort((-excess, -score))
+        keep_rejected[order[:cap]] = True
+        rejected &= keep_rejected
     return rejected, sigma

@@ -54,6 +54,22 @@ def test_inconsistent_tracks_rejects_inflated_errors():
         inconsistent_tracks(track[:-1], e, N)
 
 
+def test_rejection_is_capped_to_the_worst_tracks():
+    from sfm.track_filters import TrackRejectionOptions, inconsistent_tracks
+
+    rng = np.random.default_rng(2)
+    N, L = 100, 30
+    track = np.repeat(np.arange(N), L)
+    # heavy tails: half the tracks with 2-4.5x the noise, inflation rising with the index
+    scale = np.where(np.arange(N) >= 50, 2.0 + 2.5 * (np.arange(N) - 50) / 49, 1.0)
+    e = np.linalg.norm(rng.normal(0, 0.5, (N * L, 2)), axis=1) * scale[track]
+    full, _ = inconsistent_tracks(track, e, N, TrackRejectionOptions(max_reject_fraction=1.0))
+    assert full.sum() > 30
+    capped, _ = inconsistent_tracks(track, e, N, TrackRejectionOptions(max_reject_fraction=0.2))
+    assert capped.sum() == 20 and not (capped & ~full).any()
+    assert capped[80:].sum() >= 15  # the most inflated (a random pick: about 8)
+
+
 def test_noiseless_tracks_are_kept():
     from sfm.track_filters import inconsistent_tracks
 
