@@ -341,10 +341,16 @@ class Pipeline:
                              "reconstruct the camera from")
         bar = tqdm(total=100, desc="sfm", disable=not progress, leave=False, unit="%")
 
+        shown = {"stage": None, "n": -1}
+
         def report(stage: str, fraction: float) -> bool:
-            bar.set_postfix_str(stage)
-            bar.n = int(100 * fraction)
-            bar.refresh()
+            # BA reports at every residual evaluation: redraw only on a visible change
+            n = int(100 * fraction)
+            if stage != shown["stage"] or n != shown["n"]:
+                shown.update(stage=stage, n=n)
+                bar.set_postfix_str(stage, refresh=False)
+                bar.n = n
+                bar.refresh()
             return True
 
         try:
