@@ -427,6 +427,15 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
     if registered.sum() < 2:
+        if np.isfinite(R).all(axis=(1, 2)).sum() >= 2:
+            # rotations are known but no 3D path survives: the flagged rotation-only
+            # result (DAVIS paragliding-launch), as for a collapsed positioning
+            logger.info("only %d of %d frames registered: falling back to rotations only",
+                        int(registered.sum()), T)
+            stats["positioning_collapsed"] = (
+                f"only {int(registered.sum())} of {T} frames registered with a 3D path")
+            return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
+                                    stats, opts)
         raise SfmError(f"only {int(registered.sum())} of {T} frames could be registered: the "
                        "static tracks are too few or too inconsistent for a camera path")
     _check_not_collapsed(cam_from_world[registered], tri.points[tri.valid])
