@@ -237,6 +237,7 @@ class BAProblem:
                                    0.0) if refine_principal_point else np.zeros(2))
         if (self.pp_weight > 0).any() and not (self.pp_weight > 0).all():
             raise ValueError("principal_point_prior: both axes or neither need a prior")
+        self.has_pp_prior = bool((self.pp_weight > 0).all())
         self.pp0 = np.array([camera.cx, camera.cy], dtype=np.float64)
         self.fix_translations = fix_translations
         T = R0.shape[0]
@@ -264,6 +265,8 @@ class BAProblem:
             frame, axis, self.anchor_value, sensitivity = scale_anchor
             self.anchor_col = self.off_t + 3 * int(self.frame_col[frame]) + int(axis)
             self.anchor_weight = 1e3 * self.loss_scale_px / max(abs(sensitivity), 1e-12)
+        #: rows after the observations': the principal point prior's two, then the anchor's
+        self.n_prior = 2 * int(self.has_pp_prior) + int(self.anchor_col >= 0)
         self._build_pattern()
 
     # --- parameter vector -------------------------------------------------------------
@@ -353,12 +356,10 @@ class BAProblem:
                 for k in range(2):
                     rows.append(r)
                     cols.append(np.full(M, self.off_c + k))
-        self.n_prior = 2 if (self.pp_weight > 0).all() else 0
-        if self.n_prior:  # prior rows after the observations' rows
+        if self.has_pp_prior:
             rows.append(2 * M + np.arange(2))
             cols.append(self.off_c + np.arange(2))
         if self.anchor_col >= 0:
-            self.n_prior += 1
             rows.append(np.array([2 * M + self.n_prior - 1]))
             cols.append(np.array([self.anchor_col]))
         rows = np.concatenate(rows)
@@ -403,7 +404,7 @@ class BAProblem:
         e = self.errors(x, t0)
         phi, _, _ = self._robust(e)
         r = (phi[:, None] * e).ravel()
-        if (self.pp_weight > 0).all():
+        if self.has_pp_prior:
             prior = self.pp_weight * (np.array(self.principal_point(x)) - self.pp0)
             r = np.concatenate([r, prior])
         if self.anchor_col >= 0:
@@ -463,7 +464,7 @@ class BAProblem:
             if self.refine_pp:
                 parts += [Gw[:, axis, 0], Gw[:, axis, 1]]
             per_axis += parts
-        if (self.pp_weight > 0).all():
+        if self.has_pp_prior:
             per_axis.append(np.array(self.pp_weight, dtype=np.float64))
         if self.anchor_col >= 0:
             per_axis.append(np.array([self.anchor_weight]))

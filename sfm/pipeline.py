@@ -147,14 +147,14 @@ class PipelineOptions:
     #: again: sideways and orbiting cameras hardly constrain cy, which then trades with the
     #: pitch of every camera (0: no check)
     max_principal_point_std_px: float = 2.0
-    #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
-    #: again with the refined focal (at most max_calibration_passes passes in all)
     #: self-calibrated focal: BA with the focal held and the track rejection run first,
     #: then BA with the focal free on the remaining tracks. Off: on the demo clip's LK
     #: tracks it halves the ATE (1.1 % -> 0.59 %), but on GT tracks with mislabels the
     #: rejection at a still imperfect focal drops true static tracks (eval clip 3: 82/119
     #: frames registered instead of 119/119; clip 7 focal -2.4 % instead of -1.1 %)
     clean_before_focal: bool = False
+    #: when BA moves a self-calibrated focal by more than this fraction, stages 2-6 run
+    #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
     #: stages to skip, from SKIPPABLE_STAGES
@@ -514,7 +514,7 @@ def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int
 
 def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
                        obs: Observations) -> None:
-    """Raise SfmError when global positioning put the points onto the cameras.
+    """Raise PositioningCollapsed when global positioning put the points onto the cameras.
 
     The homogeneous positioning system has a near-trivial solution when the tracks hardly
     constrain translation: a few cameras carry the unit norm and every point sits next to

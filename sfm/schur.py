@@ -159,7 +159,7 @@ class ColumnSplit:
     def __init__(self, J: csr_matrix, cols_a: np.ndarray, cols_b: np.ndarray):
         probe = csr_matrix((np.arange(1, J.nnz + 1, dtype=np.float64), J.indices, J.indptr),
                            shape=J.shape)
-        self._indices, self._indptr = J.indices, J.indptr
+        self._shape, self._indices, self._indptr = J.shape, J.indices, J.indptr
         self._parts = []
         for cols in (cols_a, cols_b):
             part = probe[:, np.asarray(cols, np.int64)].tocsr()
@@ -169,7 +169,10 @@ class ColumnSplit:
 
     def __call__(self, J: csr_matrix) -> tuple[csr_matrix, csr_matrix]:
         """The two column blocks of J (same pattern as at construction)."""
-        if J.indices is not self._indices and not np.array_equal(J.indptr, self._indptr):
+        same = (J.shape == self._shape
+                and (J.indptr is self._indptr or np.array_equal(J.indptr, self._indptr))
+                and (J.indices is self._indices or np.array_equal(J.indices, self._indices)))
+        if not same:
             raise ValueError("ColumnSplit: J's sparsity pattern changed")
         return tuple(csr_matrix((J.data[perm], idx, ptr), shape=shape)
                      for perm, idx, ptr, shape in self._parts)

@@ -248,7 +248,6 @@ def triangulate_tracks(
     Rf = np.where(posed[:, None, None], R, np.eye(3))
     tf = np.where(posed[:, None], t, 0.0)
     inlier = posed[obs.frame] & (obs.weight > 0)
-    w = np.where(inlier, obs.weight, 0.0)
     X = np.full((num_tracks, 3), np.nan)
     redo = np.ones(len(obs), bool)  # observations of the tracks to (re)triangulate
     err = np.full(len(obs), np.inf)
@@ -273,7 +272,7 @@ def triangulate_tracks(
         dropped = np.zeros(num_tracks, bool)
         dropped[obs.track[drop]] = True
         redo = dropped[obs.track]
-    err, _ = reprojection_errors(Rf, tf, K, obs, X, k1)
+    # err is current: only the re-solved tracks' points moved, and their errors were redone
     inlier = posed[obs.frame] & (obs.weight > 0) & (err <= opts.max_reproj_error_px)
     angle = triangulation_angles_deg(Rf, tf, obs, X, inlier.astype(np.float64))
     count = np.bincount(obs.track[inlier], minlength=num_tracks)

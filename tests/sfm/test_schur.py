@@ -150,3 +150,8 @@ def test_column_split_matches_slicing():
         Ma, Mb = split(M)
         assert np.array_equal(Ma.toarray(), M.toarray()[:, a])
         assert np.array_equal(Mb.toarray(), M.toarray()[:, b])
+    other = A.copy()
+    other.indices = other.indices.copy()
+    other.indices[0] = (other.indices[0] + 1) % 12  # same counts per row, other columns
+    with pytest.raises(ValueError, match="pattern changed"):
+        split(other)
