@@ -348,6 +348,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 # flagged, rather than a failure or an invented path
                 logger.info("%s: falling back to rotations only", err)
                 stats["positioning_collapsed"] = str(err)
+                stats["rotation_only_reason"] = ("the static tracks do not constrain the "
+                                                 "camera translation (positioning collapsed)")
                 return _rotation_result(ts, static, camera, focal_source, given, R, graph,
                                         run, stats, opts)
             t = pos.t
@@ -432,8 +434,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             # result (DAVIS paragliding-launch), as for a collapsed positioning
             logger.info("only %d of %d frames registered: falling back to rotations only",
                         int(registered.sum()), T)
-            stats["positioning_collapsed"] = (
-                f"only {int(registered.sum())} of {T} frames registered with a 3D path")
+            stats["rotation_only_reason"] = (
+                f"only {int(registered.sum())} of {T} frames kept a 3D path")
             return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
                                     stats, opts)
         raise SfmError(f"only {int(registered.sum())} of {T} frames could be registered: the "
@@ -701,10 +703,9 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[posed] = poses_from_rt(R[posed], np.zeros((int(posed.sum()), 3)))
     stats["num_registered"] = int(posed.sum())
-    why = (f"only {stats['num_parallax_pairs']} of "
-           f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax")
-    if "positioning_collapsed" in stats:
-        why = "the static tracks do not constrain the camera translation (positioning collapsed)"
+    why = stats.get("rotation_only_reason") or (
+        f"only {stats['num_parallax_pairs']} of "
+        f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax")
     message = (f"pure rotation: {why}; rotations and f = {camera.fx:.1f} px ({focal_source}), "
                "camera centres left at the origin, no 3D points")
     logger.warning(message)
