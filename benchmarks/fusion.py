@@ -181,18 +181,23 @@ def sim3_to_gt(clip, rec: dict, world_from_cam: np.ndarray
     return umeyama_sim3(src, dst)
 
 
-def evaluate(clip, rec: dict, depth: np.ndarray, options: FusionOptions) -> dict:
-    """Fuse one clip and score it (see the module docstring)."""
+def fusion_inputs(clip, rec: dict, depth: np.ndarray) -> FusionInputs:
+    """What fusion needs for a generated clip, its SfM result and a depth [T, H, W]."""
     registered = rec["registered"].astype(bool)
-    cam_from_world = rec["cam_from_world"]
-    world_from_cam = np.full_like(cam_from_world, np.nan)
-    world_from_cam[registered] = np.linalg.inv(cam_from_world[registered])
-    inputs = FusionInputs(
+    world_from_cam = np.full_like(rec["cam_from_world"], np.nan)
+    world_from_cam[registered] = np.linalg.inv(rec["cam_from_world"][registered])
+    return FusionInputs(
         frames=clip.frames, depth=depth, K=rec["K"], world_from_cam=world_from_cam,
         registered=registered, tracks=clip.tracks.astype(np.float64), visible=clip.visible,
         is_dynamic=clip.dynamic.astype(bool), sfm_points=rec["points"],
         point_ok=rec["point_inlier"].astype(bool), image_size=clip.image_size,
         mask_radius_px=mask_radius_for(clip.visible, clip.image_size))
+
+
+def evaluate(clip, rec: dict, depth: np.ndarray, options: FusionOptions) -> dict:
+    """Fuse one clip and score it (see the module docstring)."""
+    inputs = fusion_inputs(clip, rec, depth)
+    registered, world_from_cam = inputs.registered, inputs.world_from_cam
     start = time.perf_counter()
     cloud, _, fit = fuse_inputs(inputs, options)
     seconds = time.perf_counter() - start
@@ -465,16 +470,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def render_synth(clip, rec: dict, source: str, options: FusionOptions, png: Path) -> None:
     """Fuse the clip again and render it (see render_figure)."""
-    registered = rec["registered"].astype(bool)
-    world_from_cam = np.full_like(rec["cam_from_world"], np.nan)
-    world_from_cam[registered] = np.linalg.inv(rec["cam_from_world"][registered])
     depth = corrupt_depth(clip.depth, int(clip.meta["seed"]), distort=source == "gt_distorted")
-    inputs = FusionInputs(
-        frames=clip.frames, depth=depth, K=rec["K"], world_from_cam=world_from_cam,
-        registered=registered, tracks=clip.tracks.astype(np.float64), visible=clip.visible,
-        is_dynamic=clip.dynamic.astype(bool), sfm_points=rec["points"],
-        point_ok=rec["point_inlier"].astype(bool), image_size=clip.image_size,
-        mask_radius_px=mask_radius_for(clip.visible, clip.image_size))
+    inputs = fusion_inputs(clip, rec, depth)
+    world_from_cam = inputs.world_from_cam
     cloud, _, _ = fuse_inputs(inputs, options)
     pts, cols, frame = cloud.combined()
     render_figure(png, pts, cols, frame, world_from_cam, rec["K"],
