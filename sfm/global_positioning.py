@@ -31,7 +31,7 @@ from sfm.geometry import pixels_to_normalized
 from sfm.scene import Observations
 
 __all__ = ["GlobalPositioningOptions", "PositioningResult", "global_positioning",
-           "resect_translations"]
+           "resect_translations", "truncated_mean_sq"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +51,11 @@ class GlobalPositioningOptions:
     #: are resected from the points (see `resect_translations`); 0 disables it
     min_frame_inlier_ratio: float = 0.5
     resection_iterations: int = 10
+    #: the iterate returned is the one with the lowest mean truncated squared reprojection
+    #: error, min(e^2, c^2) with this c in pixels (c^2 behind the camera): the reweighting
+    #: is not monotone and can walk from a good first iterate into the collapsed solution
+    #: (eval clip 3 with clean labels: 0.7 px median error at iteration 0, 12 px at 9)
+    selection_truncation_px: float = 4.0
 
 
 @dataclass
@@ -146,6 +151,7 @@ def global_positioning(
     err = np.zeros(M)
     robust = np.ones(M)
     t_prev, X_prev = t, X
+    best_score, best = np.inf, None
     for it in range(opts.num_iterations):
         V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
         tr_V = np.trace(V, axis1=1, axis2=2)
@@ -201,6 +207,9 @@ def global_positioning(
         with np.errstate(divide="ignore", invalid="ignore"):
             err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)
         err = np.where(z > 0, err, np.inf)
+        score = truncated_mean_sq(err, opts.selection_truncation_px, obs.weight[use])
+        if score < best_score:
+            best_score, best = score, (t, X, z, err)
         sigma = opts.robust_scales_px[min(it, len(opts.robust_scales_px) - 1)]
         robust = np.where(z > 0, 1.0 / (1.0 + (err / sigma) ** 2), 0.0)
         z_floor = 1e-3 * np.median(z[z > 0]) if (z > 0).any() else 1.0
@@ -209,6 +218,13 @@ def global_positioning(
         logger.debug("positioning iter %d: median error %.3f px, %.1f%% inliers (sigma %.1f px)",
                      it, float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any()
                      else np.inf, 100 * np.mean(robust > 0.5), sigma)
+
+    if best is not None:
+        if best[0] is not t_prev:
+            logger.debug("positioning: keeping an earlier iterate (score %.3f px^2)",
+                         best_score)
+        t, X, z, err = best
+        robust = np.where(z > 0, 1.0 / (1.0 + (err / opts.robust_scales_px[-1]) ** 2), 0.0)
 
     # Frames the joint solution gave up on: on low-parallax clips its algebraic first
     # iterate can park one camera (often the root, whose t is fixed at 0) far from the
@@ -248,6 +264,14 @@ def global_positioning(
     w_all = np.zeros(M_all)
     w_all[use] = robust
     return PositioningResult(t=t_out, points=pts, error_px=err_all, weight=w_all)
+
+
+def truncated_mean_sq(error_px: np.ndarray, truncation_px: float,
+                      weight: np.ndarray | None = None) -> float:
+    """Weighted mean of min(e^2, c^2) over errors [M] pixels (inf counts c^2)."""
+    e2 = np.minimum(np.square(error_px), float(truncation_px) ** 2)
+    w = np.ones(e2.shape) if weight is None else np.asarray(weight, np.float64)
+    return float(np.sum(w * e2) / max(float(np.sum(w)), 1e-300))
 
 
 def resect_translations(R: np.ndarray, m: np.ndarray, frame: np.ndarray, X: np.ndarray,

@@ -157,6 +157,10 @@ class PipelineOptions:
     #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
+    #: a self-calibrated focal that BA takes beyond this narrow a horizontal field of view
+    #: is not credible (BA ran off along a flat valley: DAVIS blackswan went to f = 36,367 px,
+    #: a 1.3 deg view); the run then ends as the flagged rotation-only result
+    min_credible_fov_deg: float = 5.0
     #: stages to skip, from SKIPPABLE_STAGES
     skip: tuple[str, ...] = ()
     #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
@@ -322,6 +326,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 filter_pairs_by_rotation_error(graph, R, vf.max_rotation_error_deg)
             component = largest_connected_component(graph)
             R[~component] = np.nan
+            R_averaged, camera_averaged = R.copy(), camera
             valid = graph.valid_pairs()
             n_parallax = sum(1 for p in valid if not p.rotation_only)
             stats["num_parallax_pairs"] = n_parallax
@@ -411,6 +416,17 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             break
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
         camera = Camera(W, H, camera.fx, camera.fy, camera.cx, camera.cy)
+
+    fov = float(np.degrees(2.0 * np.arctan2(0.5 * W, camera.fx)))
+    if focal_source == "self_calibrated" and not fov >= opts.min_credible_fov_deg:
+        logger.info("focal diverged in BA (f = %.0f px): falling back to rotations only",
+                    camera.fx)
+        stats["diverged_focal_px"] = float(camera.fx)
+        stats["rotation_only_reason"] = (
+            f"the focal ran off in bundle adjustment (f = {camera.fx:.0f} px, a {fov:.1f} deg "
+            "view): the tracks constrain neither the focal nor the translation")
+        return _rotation_result(ts, static, camera_averaged, focal_source, given, R_averaged,
+                                graph, run, stats, opts)
 
     # 7. final triangulation of every static track
     with run.stage("final_triangulation"):

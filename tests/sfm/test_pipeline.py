@@ -155,3 +155,16 @@ def test_collapsed_positioning_is_refused():
     _check_positioning(R, t_small, np.array([[0.0, 0.0, 2e-4], [1e-6, 0.0, 1e-4]]), obs3)
     with pytest.raises(PositioningCollapsed):
         _check_positioning(R, t_small, far_and_near, obs3)
+
+
+def test_a_focal_beyond_the_credible_field_of_view_ends_as_rotation_only():
+    # the noiseless orbit's focal is exact (about 64 deg); demanding a 70 deg minimum view
+    # makes it "run off", which must give the flagged rotation-only result, not a path
+    clip = make_synthetic_clip(0, num_frames=20, num_tracks=200, motion="orbit")
+    rec = _run(clip, options=PipelineOptions(min_credible_fov_deg=70.0))
+    assert rec.status == "pure_rotation"
+    assert "focal ran off" in rec.message
+    assert rec.stats["diverged_focal_px"] == pytest.approx(clip.K[0, 0], rel=1e-3)
+    # given intrinsics are never second-guessed
+    rec = _run(clip, intrinsics=clip.K, options=PipelineOptions(min_credible_fov_deg=70.0))
+    assert rec.status == "ok"
