@@ -67,7 +67,12 @@ PRECONDITIONERS = ("auto", "schur", "block_jacobi")
 class BundleAdjustmentOptions:
     """Global BA; the solver and loss are built from these when it runs."""
 
-    loss: str = "huber"
+    #: Cauchy, not Huber: the movers labelled static move coherently, and Huber's linear
+    #: tail lets a few dozen of them bend a free focal (eval clip 2, BA started at the ground
+    #: truth with its 10 % mislabels: focal +27.7 % under Huber, +12.7 % under Cauchy;
+    #: +11.6 % / +1.7 % after track rejection). Measured on the 8 eval clips, the demo and
+    #: 11 real clips: see docs/benchmarks.md (fourth session)
+    loss: str = "cauchy"
     loss_scale_px: float = 1.0
     refine_focal: bool = True
     refine_k1: bool = False

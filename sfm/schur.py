@@ -34,16 +34,17 @@ from scipy.sparse.linalg import LinearOperator
 __all__ = ["SchurPreconditioner", "ColumnSplit", "point_blocks", "block_inverse_sqrt"]
 
 
-def point_blocks(J_p: csr_matrix, num_points: int) -> np.ndarray:
+def point_blocks(J_p: csr_matrix, num_points: int, J_pT: csr_matrix | None = None
+                 ) -> np.ndarray:
     """The 3x3 diagonal blocks of J_p^T J_p.
 
     Args:
         J_p: [R, 3P] sparse Jacobian of the point columns (point j in columns 3j..3j+2).
-        num_points: P.
+        num_points: P. J_pT: J_p^T as CSR when the caller has it already.
     Returns:
         [P, 3, 3] float64 blocks.
     """
-    H = (J_p.T @ J_p).tocoo()
+    H = ((J_p.T.tocsr() if J_pT is None else J_pT) @ J_p).tocoo()
     keep = H.row // 3 == H.col // 3
     blocks = np.zeros((num_points, 3, 3))
     np.add.at(blocks, (H.row[keep] // 3, H.row[keep] % 3, H.col[keep] % 3), H.data[keep])
@@ -95,13 +96,15 @@ class SchurPreconditioner:
             Jcsc = J.tocsc()
             J_c = Jcsc[:, self.cam_cols].tocsr()
             J_p = Jcsc[:, self.pt_cols].tocsr()
-        self.Q_blocks, Hpp_inv = block_inverse_sqrt(point_blocks(J_p, P), point_floor)
+        # each transpose converted once: scipy's CSC @ CSR converts the CSC operand anew
+        J_pT = J_p.T.tocsr()
+        self.Q_blocks, Hpp_inv = block_inverse_sqrt(point_blocks(J_p, P, J_pT), point_floor)
         Hpp_inv_sp = _block_diag(Hpp_inv)
         self.Q = _block_diag(self.Q_blocks)
-        B = (J_p.T @ J_c).tocsr()  # [3P, nc] = H_pc
+        B = (J_pT @ J_c).tocsr()  # [3P, nc] = H_pc
         self.G = (Hpp_inv_sp @ B).tocsr()  # [3P, nc] = H_pp^-1 H_pc
-        self.G_T = self.G.T.tocsr()
-        S = (J_c.T @ J_c).toarray()
+        self.G_T = self.G.T  # CSC: its products with vectors need no conversion
+        S = (J_c.T.tocsr() @ J_c).toarray()
         if P:
             S -= _gram_chunked((self.Q @ B).tocsr(), chunk_entries)
         S = 0.5 * (S + S.T)
@@ -136,7 +139,7 @@ class SchurPreconditioner:
 
     def operator(self, J: csr_matrix) -> LinearOperator:
         """J P as a LinearOperator [R, n] (J at any x, same sparsity as at x_ref)."""
-        JT = J.T.tocsr()
+        JT = J.T  # CSC, multiplied by vectors only
 
         def matvec(v):
             return J @ self.to_x(np.ravel(v))

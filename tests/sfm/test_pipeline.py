@@ -130,7 +130,7 @@ def test_bad_input_errors():
 
 def test_options_round_trip_to_dict():
     d = PipelineOptions().to_dict()
-    assert d["bundle_adjustment"]["loss"] == "huber" and "view_graph" in d
+    assert d["bundle_adjustment"]["loss"] == "cauchy" and "view_graph" in d
 
 
 def test_collapsed_positioning_is_refused():

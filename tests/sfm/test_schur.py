@@ -106,7 +106,8 @@ def test_schur_and_block_jacobi_reach_the_same_cost():
     cam = Camera.centred(clip.width, clip.height, 1.03 * clip.K[0, 0])
     costs, evals = {}, {}
     for pc in ("schur", "block_jacobi"):
-        opts = BundleAdjustmentOptions(num_rounds=1, max_iterations=200, preconditioner=pc)
+        opts = BundleAdjustmentOptions(loss="huber", num_rounds=1, max_iterations=200,
+                                       preconditioner=pc)
         res = bundle_adjust(R0, t0, X0, cam, obs, 0, opts)
         costs[pc], evals[pc] = res.final_cost, res.num_evaluations
         assert res.final_cost < 0.1 * res.initial_cost
