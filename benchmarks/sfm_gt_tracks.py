@@ -6,7 +6,9 @@
    GT tracks get 0.5 px Gaussian noise, 5% of the tracks become random walks and 10% of
    the dynamic tracks are labelled static (sfm.synthetic.corrupt_tracks). `sfm.reconstruct`
    runs with unknown intrinsics; ATE (Sim(3), metrics.pose via evo) relative to the GT
-   trajectory's extent, focal error, registration.
+   trajectory's extent, focal error, registration; and the oracle floor: the ATE that BA
+   reaches from the ground truth with the true intrinsics on the truly static tracks of
+   the same noisy input (what any estimator can hope for at that noise and track count).
 2. BA speed: our BA (scipy least_squares) and pycolmap.bundle_adjustment (Ceres) on the
    same problem -- the pipeline's BA input on one clip: same points, observations, initial
    values, Huber loss of the same scale, one round without outlier removal -- time and final
@@ -149,10 +151,42 @@ def rotation_errors_deg(gt: np.ndarray, est: np.ndarray, registered: np.ndarray)
     return {"rot_err_mean_deg": float(err.mean()), "rot_err_max_deg": float(err.max())}
 
 
+def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
+    """ATE (same units as pose_errors) that BA reaches from the ground truth, with the true
+    intrinsics held, on the truly static tracks of the same noisy input (no random walks,
+    no mislabelled movers): about the best any estimator can do on this clip at this noise
+    level and track count.
+
+    Args:
+        clip: an evaluation clip. xy: [N, T, 2] the noisy tracks the benchmark gave the
+            pipeline. outlier: [N] bool, the random-walk tracks.
+    """
+    from sfm.inputs import prepare_tracks
+
+    static = ~np.asarray(clip.dynamic, bool) & ~outlier
+    ts = prepare_tracks(xy, clip.visible, clip.image_size, static.astype(np.float64))
+    obs = ts.observations(ts.static_weight > 0.5)
+    cfw = invert_poses(clip.world_from_cam)
+    P = np.asarray(clip.points_world, np.float64)
+    with np.errstate(invalid="ignore"):
+        X = np.nanmean(P, axis=1) if P.ndim == 3 else P  # static points do not move
+    K = clip.K
+    W, H = clip.image_size
+    cam = Camera(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    ba = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], X, cam, obs, 0,
+                       BundleAdjustmentOptions(refine_focal=False))
+    est = np.tile(np.eye(4), (clip.num_frames, 1, 1))
+    est[:, :3, :3], est[:, :3, 3] = ba.R, ba.t
+    est = invert_poses(est)
+    everyone = np.ones(clip.num_frames, bool)
+    ate = pose_errors(clip.world_from_cam, est, everyone, clip.fps)["ate"]
+    return ate if np.isfinite(ate) else _umeyama_ate(clip.world_from_cam, est, everyone)
+
+
 def run_accuracy(clips: list, seed: int) -> list[dict]:
     rows = []
     for k, clip in enumerate(clips):
-        xy, labels, _ = corrupt_tracks(
+        xy, labels, outlier = corrupt_tracks(
             clip.tracks, clip.visible, clip.dynamic, clip.image_size, seed=seed + k
         )
         t0, c0 = time.perf_counter(), time.process_time()
@@ -196,6 +230,8 @@ def run_accuracy(clips: list, seed: int) -> list[dict]:
                 row["ate"] = _umeyama_ate(clip.world_from_cam, rec.world_from_cam,
                                           rec.registered)
             row["ate_pct_extent"] = 100 * row["ate"] / ext if ext > 0 else float("nan")
+        if ext > 0:
+            row["oracle_ate_pct_extent"] = 100 * oracle_floor_ate(clip, xy, outlier) / ext
         rows.append(row)
         logger.info("clip %d: %s", k, row)
     return rows
@@ -391,15 +427,16 @@ def print_tables(result: dict) -> None:
         print("\n## Accuracy (unknown intrinsics; 0.5 px noise, 5% random walks, 10% mislabels)")
         print(
             "| seed | trajectory | difficulty | frames | extent / depth | status | registered "
-            "| ATE % extent | rot. err. mean / max deg | focal err % | time s |"
+            "| ATE % extent | oracle floor % | rot. err. mean / max deg | focal err % | time s |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in acc:
             print(
                 f"| {r['seed']} | {r['trajectory']} | {r['difficulty']} | {r['frames']} | "
                 f"{_fmt(r.get('extent_over_depth'))} | "
                 f"{r['status']} | {r['registered']}/{r['frames']} | "
-                f"{_fmt(r.get('ate_pct_extent'))} | {_fmt(r.get('rot_err_mean_deg'))} / "
+                f"{_fmt(r.get('ate_pct_extent'))} | {_fmt(r.get('oracle_ate_pct_extent'))} | "
+                f"{_fmt(r.get('rot_err_mean_deg'))} / "
                 f"{_fmt(r.get('rot_err_max_deg'))} | {_fmt(r['focal_err_pct'], '+.2f')} | "
                 f"{_fmt(r['time_s'], '.1f')} |"
             )
