@@ -161,6 +161,9 @@ class PipelineOptions:
     #: is not credible (BA ran off along a flat valley: DAVIS blackswan went to f = 36,367 px,
     #: a 1.3 deg view); the run then ends as the flagged rotation-only result
     min_credible_fov_deg: float = 5.0
+    #: fewer registered frames than this fraction of the clip (and at least 2) is not a
+    #: camera path: the run ends as the flagged rotation-only result
+    min_registered_fraction: float = 0.25
     #: stages to skip, from SKIPPABLE_STAGES
     skip: tuple[str, ...] = ()
     #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
@@ -444,16 +447,18 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
-    if registered.sum() < 2:
-        if np.isfinite(R).all(axis=(1, 2)).sum() >= 2:
-            # rotations are known but no 3D path survives: the flagged rotation-only
-            # result (DAVIS paragliding-launch), as for a collapsed positioning
+    if registered.sum() < max(2.0, opts.min_registered_fraction * T):
+        if np.isfinite(R_averaged).all(axis=(1, 2)).sum() >= 2:
+            # rotations are known but (almost) no 3D path survives: the flagged rotation-only
+            # result (DAVIS paragliding-launch: 0 of 80; a generated forward clip on LK
+            # tracks: 2 of 48, f twice the truth), as for a collapsed positioning; from
+            # the averaged rotations and the focal they were made with
             logger.info("only %d of %d frames registered: falling back to rotations only",
                         int(registered.sum()), T)
             stats["rotation_only_reason"] = (
                 f"only {int(registered.sum())} of {T} frames kept a 3D path")
-            return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
-                                    stats, opts)
+            return _rotation_result(ts, static, camera_averaged, focal_source, given,
+                                    R_averaged, graph, run, stats, opts)
         raise SfmError(f"only {int(registered.sum())} of {T} frames could be registered: the "
                        "static tracks are too few or too inconsistent for a camera path")
     _check_not_collapsed(cam_from_world[registered], tri.points[tri.valid])

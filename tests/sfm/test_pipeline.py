@@ -168,3 +168,16 @@ def test_a_focal_beyond_the_credible_field_of_view_ends_as_rotation_only():
     # given intrinsics are never second-guessed
     rec = _run(clip, intrinsics=clip.K, options=PipelineOptions(min_credible_fov_deg=70.0))
     assert rec.status == "ok"
+
+
+def test_too_few_registered_frames_end_as_rotation_only():
+    # every frame registers on the noiseless orbit; asking for more than all of them
+    # exercises the fallback: rotations from rotation averaging, no invented path
+    clip = make_synthetic_clip(0, num_frames=20, num_tracks=200, motion="orbit")
+    rec = _run(clip, options=PipelineOptions(min_registered_fraction=1.01))
+    assert rec.status == "pure_rotation" and "20 of 20 frames kept a 3D path" in rec.message
+    assert rec.registered.all() and not rec.point_inlier.any()
+    R_est, R_gt = rec.world_from_cam[:, :3, :3], clip.world_from_cam[:, :3, :3]
+    rel_est = np.swapaxes(R_est[0], 0, 1) @ R_est[-1]
+    rel_gt = np.swapaxes(R_gt[0], 0, 1) @ R_gt[-1]
+    assert rotation_angle_deg(rel_est.T @ rel_gt) < 0.1
