@@ -359,7 +359,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 stats["rotation_only_reason"] = ("the static tracks do not constrain the "
                                                  "camera translation (positioning collapsed)")
                 return _rotation_result(ts, static, camera, focal_source, given, R, graph,
-                                        run, stats, opts)
+                                        run, stats, opts, refine=False)
             t = pos.t
             R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
             points = pos.points
@@ -429,7 +429,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             f"the focal ran off in bundle adjustment (f = {camera.fx:.0f} px, a {fov:.1f} deg "
             "view): the tracks constrain neither the focal nor the translation")
         return _rotation_result(ts, static, camera_averaged, focal_source, given, R_averaged,
-                                graph, run, stats, opts)
+                                graph, run, stats, opts, refine=False)
 
     # 7. final triangulation of every static track
     with run.stage("final_triangulation"):
@@ -458,7 +458,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             stats["rotation_only_reason"] = (
                 f"only {int(registered.sum())} of {T} frames kept a 3D path")
             return _rotation_result(ts, static, camera_averaged, focal_source, given,
-                                    R_averaged, graph, run, stats, opts)
+                                    R_averaged, graph, run, stats, opts, refine=False)
         raise SfmError(f"only {int(registered.sum())} of {T} frames could be registered: the "
                        "static tracks are too few or too inconsistent for a camera path")
     _check_not_collapsed(cam_from_world[registered], tri.points[tri.valid])
@@ -692,8 +692,13 @@ def _static_result(ts: TrackSet, camera: Camera, focal_source: str, graph: ViewG
 
 def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_source: str,
                      given: Camera | None, R: np.ndarray, graph: ViewGraph, run: _Run,
-                     stats: dict, opts: PipelineOptions) -> Reconstruction:
-    """Pure rotation: refine rotations (and focal) with points as directions, t = 0."""
+                     stats: dict, opts: PipelineOptions, refine: bool = True) -> Reconstruction:
+    """Pure rotation: refine rotations (and focal) with points as directions, t = 0.
+
+    refine=False keeps R and the camera as given: the fallbacks of a clip whose frame pairs
+    do show parallax (positioning collapsed, too few frames registered, the focal ran off),
+    where a rotation-only BA would bend the rotations to absorb the translation (a
+    translating orbit: 19 deg off end to end)."""
     T, N = ts.num_frames, ts.num_tracks
     posed = np.isfinite(R).all(axis=(1, 2))
     root = int(np.flatnonzero(posed)[0])
@@ -707,7 +712,7 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
     b = bearings_from_pixels(obs.xy[first[has]], camera.K)
     dirs[has] = np.einsum("nji,nj->ni", R[obs.frame[first[has]]], b)
     with run.stage("bundle_adjustment"):
-        if "bundle_adjustment" not in run.skip:
+        if refine and "bundle_adjustment" not in run.skip:
             ba_opts = _ba_options(opts, given)
             ba_opts.fix_translations = True
             ba_opts.refine_principal_point = False  # keep the rotation-only BA small
