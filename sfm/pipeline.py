@@ -359,7 +359,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 stats["rotation_only_reason"] = ("the static tracks do not constrain the "
                                                  "camera translation (positioning collapsed)")
                 return _rotation_result(ts, static, camera, focal_source, given, R, graph,
-                                        run, stats, opts, refine=False)
+                                        run, stats, opts)
             t = pos.t
             R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
             points = pos.points
@@ -695,10 +695,12 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
                      stats: dict, opts: PipelineOptions, refine: bool = True) -> Reconstruction:
     """Pure rotation: refine rotations (and focal) with points as directions, t = 0.
 
-    refine=False keeps R and the camera as given: the fallbacks of a clip whose frame pairs
-    do show parallax (positioning collapsed, too few frames registered, the focal ran off),
-    where a rotation-only BA would bend the rotations to absorb the translation (a
-    translating orbit: 19 deg off end to end)."""
+    refine=False keeps R and the camera as given: the fallbacks of a clip whose path did
+    come out of positioning (too few frames registered, the focal ran off), where a
+    rotation-only BA would bend the rotations to absorb the translation (a translating
+    orbit: 19 deg off end to end). A collapsed positioning keeps the refinement: the
+    translation is then too weak to see (pillow: f 695 px without it, 311 with it; its
+    sibling clips from the same phone give 366-376 px)."""
     T, N = ts.num_frames, ts.num_tracks
     posed = np.isfinite(R).all(axis=(1, 2))
     root = int(np.flatnonzero(posed)[0])
