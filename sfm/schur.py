@@ -46,9 +46,10 @@ def point_blocks(J_p: csr_matrix, num_points: int, J_pT: csr_matrix | None = Non
     """
     H = ((J_p.T.tocsr() if J_pT is None else J_pT) @ J_p).tocoo()
     keep = H.row // 3 == H.col // 3
-    blocks = np.zeros((num_points, 3, 3))
-    np.add.at(blocks, (H.row[keep] // 3, H.row[keep] % 3, H.col[keep] % 3), H.data[keep])
-    return blocks
+    flat = 9 * (H.row[keep] // 3) + 3 * (H.row[keep] % 3) + H.col[keep] % 3
+    # bincount, not np.add.at (several times slower)
+    return np.bincount(flat, weights=H.data[keep], minlength=9 * num_points).reshape(
+        num_points, 3, 3)
 
 
 def block_inverse_sqrt(H: np.ndarray, rel_floor: float = 1e-10
@@ -209,8 +210,14 @@ def _gram_chunked(A: csr_matrix, chunk_entries: int) -> np.ndarray:
     keep = body[A.indices]
     lo = np.full(A.shape[0], n, np.int64)
     hi = np.full(A.shape[0], -1, np.int64)
-    np.minimum.at(lo, row_of[keep], A.indices[keep])
-    np.maximum.at(hi, row_of[keep], A.indices[keep])
+    # first and last body column of each row: the indices are sorted within a row, so
+    # these are the ends of each row's run (np.minimum.at was half of BA's time on
+    # DAVIS paragliding-launch)
+    r, c = row_of[keep], A.indices[keep]
+    if r.size:
+        change = r[1:] != r[:-1]
+        first, last = np.r_[True, change], np.r_[change, True]
+        lo[r[first]], hi[r[last]] = c[first], c[last]
     rows = np.flatnonzero(np.diff(A.indptr) > 0)
     order = rows[np.argsort(lo[rows], kind="stable")]
     A, lo, hi = A[order].tocsr(), lo[order], hi[order]
