@@ -46,7 +46,7 @@ from sfm.bundle_adjustment import (  # noqa: E402
     bundle_adjust,
     robust_cost,  # noqa: E402
 )
-from sfm.geometry import invert_poses, so3_exp  # noqa: E402
+from sfm.geometry import invert_poses, poses_from_rt, so3_exp  # noqa: E402
 from sfm.scene import Camera, Observations  # noqa: E402
 from sfm.synthetic import corrupt_tracks, make_synthetic_clip  # noqa: E402
 
@@ -161,7 +161,7 @@ def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
         clip: an evaluation clip. xy: [N, T, 2] the noisy tracks the benchmark gave the
             pipeline. outlier: [N] bool, the random-walk tracks.
     """
-    from sfm.inputs import prepare_tracks
+    from sfm.inputs import parse_intrinsics, prepare_tracks
 
     static = ~np.asarray(clip.dynamic, bool) & ~outlier
     ts = prepare_tracks(xy, clip.visible, clip.image_size, static.astype(np.float64))
@@ -170,14 +170,10 @@ def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
     P = np.asarray(clip.points_world, np.float64)
     with np.errstate(invalid="ignore"):
         X = np.nanmean(P, axis=1) if P.ndim == 3 else P  # static points do not move
-    K = clip.K
-    W, H = clip.image_size
-    cam = Camera(W, H, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    cam = parse_intrinsics(clip.K, *clip.image_size)
     ba = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], X, cam, obs, 0,
                        BundleAdjustmentOptions(refine_focal=False))
-    est = np.tile(np.eye(4), (clip.num_frames, 1, 1))
-    est[:, :3, :3], est[:, :3, 3] = ba.R, ba.t
-    est = invert_poses(est)
+    est = invert_poses(poses_from_rt(ba.R, ba.t))
     everyone = np.ones(clip.num_frames, bool)
     ate = pose_errors(clip.world_from_cam, est, everyone, clip.fps)["ate"]
     return ate if np.isfinite(ate) else _umeyama_ate(clip.world_from_cam, est, everyone)
