@@ -50,7 +50,14 @@ class FocalSearchOptions:
     #: horizontal field of view range of the candidates, degrees
     min_fov_deg: float = 25.0
     max_fov_deg: float = 115.0
-    num_candidates: int = 12
+    #: 7 candidates (39 % apart) and the 2 midpoints around the best (18 % apart there):
+    #: the 8 eval clips of benchmarks/sfm_gt_tracks.py get the focal of 12 candidates at
+    #: half the search time (docs/benchmarks.md, fifth session)
+    num_candidates: int = 7
+    #: after the grid, the geometric midpoints between the best candidate and its grid
+    #: neighbours are scored too (a coarse grid plus 2 midpoints resolves the best as finely
+    #: as a grid of twice the size near it, for fewer reconstructions)
+    midpoint_candidates: bool = True
     #: the calibration subset: evenly spaced keyframes and the longest static tracks
     num_keyframes: int = 20
     max_tracks: int = 400
@@ -62,11 +69,11 @@ class FocalSearchOptions:
     #: refine the best candidate by the subset's BA with the focal free
     refine: bool = True
     #: BA effort per candidate (the subset is small; the full BA refines later)
-    max_ba_iterations: int = 30
+    max_ba_iterations: int = 10
     #: candidates' BA refines the principal point (focal held): with it at the image
     #: centre, an off-centre principal point biases which focal fits best
     refine_principal_point: bool = True
-    ba_rounds: int = 2
+    ba_rounds: int = 1
 
 
 @dataclass
@@ -247,6 +254,10 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
     # few that got one are not evidence about the focal
     if np.isfinite(scores).sum() < opts.min_ok_fraction * grid.size:
         return FocalSearchResult(float("nan"), grid, scores, -1, False)
+    if opts.midpoint_candidates:
+        grid, e2 = _add_midpoints(grid, e2, int(np.nanargmin(scores)),
+                                  lambda f: errors(f, False)[0])
+        scores = truncated_scores(e2, opts.truncation_px)
     k = int(np.nanargmin(scores))
     focal, refined = float(grid[k]), False
     if opts.refine:
@@ -258,3 +269,17 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
     logger.info("focal search: f = %.1f px (best candidate %.1f px, score %.3f px^2 over %d "
                 "frames x %d tracks)", focal, grid[k], scores[k], frames.size, sel.size)
     return FocalSearchResult(focal, grid, scores, k, refined)
+
+
+def _add_midpoints(grid: np.ndarray, errors_sq: np.ndarray, best: int,
+                   errors_of: Callable[[float], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The grid [G] and its errors [G, M] with the geometric midpoints between grid[best]
+    and its neighbours added (sorted by focal)."""
+    mids = [float(np.sqrt(grid[best] * grid[j])) for j in (best - 1, best + 1)
+            if 0 <= j < grid.size]
+    if not mids:
+        return grid, errors_sq
+    grid = np.concatenate([grid, mids])
+    errors_sq = np.concatenate([errors_sq, np.stack([errors_of(f) for f in mids])])
+    order = np.argsort(grid)
+    return grid[order], errors_sq[order]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sfm import Camera, PipelineOptions
+from sfm import Camera, PipelineOptions, focal_search
 from sfm.focal_search import (
     FocalSearchOptions,
     candidate_focals,
@@ -117,3 +117,35 @@ def test_focal_search_gives_up_without_parallax():
 
     res = search_focal(ts, ts.visible, fail, FocalSearchOptions(num_candidates=3))
     assert np.isnan(res.focal_px) and res.best_index == -1 and np.isnan(res.scores).all()
+
+
+def test_midpoints_resolve_the_best_between_grid_points(monkeypatch):
+    ts, _ = _critical_orbit_clip(num_frames=10, num_tracks=50)
+    grid = candidate_focals(ts.width, 25.0, 115.0, 5)
+    f_true = grid[2] ** 0.4 * grid[3] ** 0.6  # a tenth of a grid step from the midpoint
+    tried = []
+
+    class _Rec:
+        status = "ok"
+
+        def __init__(self, camera):
+            self.camera = camera
+
+    def reconstruct(sub, cam, refine):
+        tried.append(cam.fx)
+        return _Rec(cam)
+
+    def errors(rec, xy, mask):  # squared log distance to the true focal, same everywhere
+        return np.full(int(mask.sum()), np.log(rec.camera.fx / f_true) ** 2)
+
+    monkeypatch.setattr(focal_search, "reprojection_errors_sq", errors)
+    coarse = search_focal(ts, ts.visible, reconstruct,
+                          FocalSearchOptions(num_candidates=5, refine=False,
+                                             midpoint_candidates=False))
+    assert coarse.focal_px == pytest.approx(grid[3]) and len(tried) == 5
+    tried.clear()
+    res = search_focal(ts, ts.visible, reconstruct, FocalSearchOptions(
+        num_candidates=5, refine=False, midpoint_candidates=True))
+    assert len(tried) == 7 and res.candidates_px.size == 7
+    assert res.focal_px == pytest.approx(np.sqrt(grid[2] * grid[3]))
+    assert np.all(np.diff(res.candidates_px) > 0)
