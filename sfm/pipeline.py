@@ -301,6 +301,10 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
     rejected = np.zeros(N, bool)  # tracks dropped after BA (see _reject_tracks)
+    # the state after the last pass that got through BA: a recalibration pass that fails
+    # (cat.mp4: positioning collapsed at the refined focal, 6 % from the first) keeps it
+    # rather than ending rotation-only
+    previous: tuple | None = None
     for calibration_pass in range(max(passes, 1)):
         static = static & ~rejected[:, None]
         stats["calibration_passes"] = calibration_pass + 1
@@ -338,6 +342,10 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 n_parallax >= opts.motion.min_parallax_pairs
                 and n_parallax >= opts.motion.min_parallax_pair_fraction * len(valid))
         if not translation_observable:
+            if previous is not None:
+                (R, t, camera, rejected, graph, root, R_averaged,
+                 camera_averaged) = _keep_previous_pass(previous, stats, "no parallax")
+                break
             return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
                                     stats, opts)
 
@@ -352,6 +360,10 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             try:
                 pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
             except PositioningCollapsed as err:
+                if previous is not None:
+                    (R, t, camera, rejected, graph, root, R_averaged,
+                     camera_averaged) = _keep_previous_pass(previous, stats, str(err))
+                    break
                 # the translation is not observable after all: the rotation-only result,
                 # flagged, rather than a failure or an invented path
                 logger.info("%s: falling back to rotations only", err)
@@ -412,6 +424,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                     "num_evaluations": ba.num_evaluations, "solve_time_s": ba.solve_time_s,
                     "num_observations": int(ba.obs_inlier.sum()), "message": ba.status}
 
+        previous = (R, t, camera, rejected.copy(), graph, root, R_averaged, camera_averaged)
         # a focal that BA moved far from the self-calibration: redo stages 2-6 with it
         f_start = stats.get("self_calibration", {}).get("focal_px", camera.fx)
         if calibration_pass > 0 or "bundle_adjustment" in run.skip or (
@@ -475,6 +488,13 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                           observation_inlier=obs_inlier, registered=registered, status="ok",
                           message=message, focal_source=focal_source, timings_s=run.timings,
                           stats=stats, view_graph=graph)
+
+
+def _keep_previous_pass(previous: tuple, stats: dict, reason: str) -> tuple:
+    """The state of the previous calibration pass, noting why the later one failed."""
+    logger.info("the recalibration pass failed (%s): keeping the previous pass", reason)
+    stats["recalibration_failed"] = reason
+    return previous
 
 
 #: camera-centre spread / median point distance below which the cameras have collapsed

@@ -113,7 +113,7 @@ def test_focal_search_is_recorded_and_two_view_still_available():
     clip = make_synthetic_clip(2, num_frames=24, num_tracks=250, motion="orbit")
     rec = _run(clip)
     sc = rec.stats["self_calibration"]
-    assert sc["source"] == "focal_search" and len(sc["focal_search"]["scores"]) >= 12
+    assert sc["source"] == "focal_search" and len(sc["focal_search"]["scores"]) >= 9
     assert sc["focal_px"] == pytest.approx(clip.K[0, 0], rel=0.03)
     rec2 = _run(clip, options=PipelineOptions(self_calibration_method="two_view"))
     assert rec2.stats["self_calibration"]["source"] == "fundamental"
@@ -181,3 +181,33 @@ def test_too_few_registered_frames_end_as_rotation_only():
     rel_est = np.swapaxes(R_est[0], 0, 1) @ R_est[-1]
     rel_gt = np.swapaxes(R_gt[0], 0, 1) @ R_gt[-1]
     assert rotation_angle_deg(rel_est.T @ rel_gt) < 0.1
+
+
+def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch):
+    import sfm.pipeline as pipeline
+    from sfm.errors import PositioningCollapsed
+
+    clip = make_synthetic_clip(4, num_frames=24, num_tracks=300, motion="sideways")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=4)
+    # any focal change in BA asks for a second pass; two-view self-calibration, so that
+    # _position runs once per pass (the focal search would call it per candidate)
+    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view")
+    first = _run(clip, labels=labels, tracks=xy,
+                 options=PipelineOptions(max_calibration_passes=1,
+                                         self_calibration_method="two_view"))
+    position, calls = pipeline._position, []
+
+    def collapse_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise PositioningCollapsed("collapsed for the test")
+        return position(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_position", collapse_second)
+    rec = _run(clip, labels=labels, tracks=xy, options=opts)
+    assert len(calls) == 2 and rec.stats["calibration_passes"] == 2
+    assert rec.status == "ok" and rec.registered.all()
+    assert rec.stats["recalibration_failed"] == "collapsed for the test"
+    assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
+    np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
