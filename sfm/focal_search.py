@@ -51,8 +51,8 @@ class FocalSearchOptions:
     min_fov_deg: float = 25.0
     max_fov_deg: float = 115.0
     #: 7 candidates (39 % apart) and the 2 midpoints around the best (18 % apart there):
-    #: the 8 eval clips of benchmarks/sfm_gt_tracks.py get the focal of 12 candidates at
-    #: half the search time (docs/benchmarks.md, fifth session)
+    #: the six passing eval clips of benchmarks/sfm_gt_tracks.py keep the focal that 12
+    #: candidates gave, at about half the search time (docs/benchmarks.md, fifth session)
     num_candidates: int = 7
     #: after the grid, the geometric midpoints between the best candidate and its grid
     #: neighbours are scored too (a coarse grid plus 2 midpoints resolves the best as finely
