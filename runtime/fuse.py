@@ -82,6 +82,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="TSDF truncation in voxels")
     p.add_argument("--max-depth-frac", type=float, default=d.max_depth_frac,
                    help="ignore depth beyond this x the median depth")
+    p.add_argument("--max-align-residual", type=float, default=d.max_align_residual,
+                   help="skip frames whose aligned depth misses the SfM points by more than "
+                        "this (median relative error; 0: fuse every frame)")
     p.add_argument("--edge-rel", type=float, default=d.edge_rel,
                    help="drop pixels at depth jumps larger than this x depth (0: keep all)")
     p.add_argument("--mask-radius", type=float, default=None,
@@ -108,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         if not out_dir.is_dir():
             raise ValueError(f"{out_dir}: no such output folder")
         options = FusionOptions(voxel_frac=args.voxel_frac, trunc_voxels=args.trunc_voxels,
-                                max_depth_frac=args.max_depth_frac, edge_rel=args.edge_rel,
+                                max_depth_frac=args.max_depth_frac,
+                                max_align_residual=args.max_align_residual,
+                                edge_rel=args.edge_rel,
                                 mask_radius_px=args.mask_radius,
                                 mask_depth_rel=args.mask_depth_rel,
                                 dynamic_stride_px=args.dynamic_stride,

@@ -28,6 +28,11 @@ class FusionOptions:
     voxel_frac: float = 0.01  # TSDF voxel size / median depth (benchmarks/fusion.py)
     trunc_voxels: float = 8.0  # TSDF truncation, in voxels (8 % of the median depth)
     max_depth_frac: float = 4.0  # ignore depth beyond this x median depth
+    max_align_residual: float = 0.2  # frames whose aligned depth misses their static SfM
+    #   points by more than this (median relative error) are not fused: a depth map that
+    #   disagrees with the reconstruction adds a misplaced surface (generated clip
+    #   many_movers_1000000006, focal 0.35x the truth: every frame 22-35 % off, a 3.2 M point
+    #   cloud of swept walls and 172 s of TSDF; good runs 3-17 %); 0: fuse every frame
     outlier_neighbours: int = 16
     outlier_std_ratio: float = 2.5
     dynamic_stride_px: int = 2  # sample every n-th pixel of dynamic regions
@@ -51,9 +56,10 @@ class FusionOptions:
                              f"{self.chunk_frames}")
         if self.dynamic_stride_px < 1 or self.outlier_neighbours < 1:
             raise ValueError("dynamic_stride_px and outlier_neighbours must be at least 1")
-        if self.edge_rel < 0 or self.mask_depth_rel < 0:
-            raise ValueError("edge_rel and mask_depth_rel must be >= 0 (0 = off), got "
-                             f"{self.edge_rel} and {self.mask_depth_rel}")
+        if self.edge_rel < 0 or self.mask_depth_rel < 0 or self.max_align_residual < 0:
+            raise ValueError("edge_rel, mask_depth_rel and max_align_residual must be >= 0 "
+                             f"(0 = off), got {self.edge_rel}, {self.mask_depth_rel} and "
+                             f"{self.max_align_residual}")
         if self.mask_radius_px is not None and not self.mask_radius_px > 0:
             raise ValueError(f"mask_radius_px must be positive, got {self.mask_radius_px}")
 

@@ -81,12 +81,16 @@ def _sample_nearest(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
                        static_points: np.ndarray, point_ok: np.ndarray,
-                       cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       cam_from_world: np.ndarray, max_rel_residual: float = 0.0
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Each frame's depth scaled and shifted onto the SfM depth of its static points.
 
     depths [T, h, w] relative depth (larger = farther); tracks [N, T, 2] in the depth maps'
     pixels; visible [N, T]; static_points [N, 3] world points (NaN where none); point_ok [N]
     points to trust; cam_from_world [T, 4, 4] (NaN rows: not registered).
+    max_rel_residual: a frame whose aligned depth misses its points' SfM depth by more
+    than this (median of |aligned - z| / z) stays unaligned, as if it had too few points
+    (0: every fit is kept).
     Returns aligned depth [T, h, w] float32 (NaN where a frame could not be aligned or the
     result is not in front of the camera) and per frame (scale, shift, points used) [T, 3].
     """
@@ -106,6 +110,9 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
             continue
         scale, shift, inlier = align_depth_scale_shift(d[ok], z[ok])
         if not scale > 0:
+            continue
+        residual = np.median(np.abs(scale * d[ok] + shift - z[ok]) / z[ok])
+        if max_rel_residual > 0 and not residual <= max_rel_residual:
             continue
         frame = scale * depths[t].astype(np.float64) + shift
         aligned[t] = np.where(frame > 0, frame, np.nan)
@@ -197,7 +204,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
     cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
     aligned, fit = align_frame_depths(inputs.depth.astype(np.float32, copy=False), inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
-                                      inputs.point_ok & ~inputs.is_dynamic, cam_from_world)
+                                      inputs.point_ok & ~inputs.is_dynamic, cam_from_world,
+                                      options.max_align_residual)
     radius = options.mask_radius_px or inputs.mask_radius_px
     masks = dynamic_masks(inputs.tracks, inputs.visible, inputs.is_dynamic, inputs.work_size,
                           radius, aligned if options.mask_depth_rel > 0 else None,

@@ -61,6 +61,24 @@ def test_alignment_undoes_a_per_frame_scale_and_shift(clip):
     assert np.nanmedian(err) < 0.01
 
 
+def test_a_depth_map_that_disagrees_with_the_points_is_not_aligned(clip):
+    rel, _ = _affine(clip.depth)
+    rng = np.random.default_rng(3)
+    rel[4] = rng.permutation(rel[4].ravel()).reshape(rel[4].shape)  # no relation to the scene
+    inputs = _inputs(clip, rel)
+    cam_from_world = np.linalg.inv(clip.world_from_cam)
+    args = (rel, inputs.tracks, clip.visible, inputs.sfm_points, inputs.point_ok,
+            cam_from_world)
+    kept, fit_kept = align_frame_depths(*args)  # no gate: frame 4 gets a (bad) fit
+    gated, fit = align_frame_depths(*args, max_rel_residual=0.2)
+    assert np.isfinite(fit_kept[4]).all() and np.isfinite(kept[4]).any()
+    assert np.isnan(gated[4]).all() and np.isnan(fit[4]).all()
+    others = [t for t in range(clip.num_frames) if t != 4]
+    np.testing.assert_array_equal(fit[others], fit_kept[others])
+    with pytest.raises(ValueError, match="max_align_residual"):
+        FusionOptions(max_align_residual=-0.1)
+
+
 def test_masks_from_tracks_cover_the_movers(clip):
     radius = mask_radius_for(clip.visible, clip.image_size)
     assert 2 < radius < 40
