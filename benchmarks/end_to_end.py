@@ -283,10 +283,11 @@ def all_goals(rows: Sequence[Mapping[str, Any]], subject: str) -> list[dict[str,
     return goals
 
 
-def goal_subject(rows: Sequence[Mapping[str, Any]], preferred: str = "datap") -> str:
-    """The variant the goals are checked on: `preferred`, else (when every one of its rows
-    is n/a) the first of consistent_depth, depth, no_depth, baseline that ran."""
-    for name in (preferred, "consistent_depth", "depth", "no_depth", "baseline"):
+def goal_subject(rows: Sequence[Mapping[str, Any]], preferred: str = "default") -> str:
+    """The variant the goals are checked on: `preferred` (what datap-run does without
+    options, as the issue asks), else the first of datap, consistent_depth, depth,
+    no_depth, baseline that ran."""
+    for name in (preferred, "datap", "consistent_depth", "depth", "no_depth", "baseline"):
         if any(r["variant"] == name and not r.get("na") for r in rows):
             return name
     return preferred

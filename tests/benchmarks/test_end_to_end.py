@@ -110,6 +110,7 @@ def test_static_goal_against_global_and_na_subject():
     rows = [_row("static", "a", "datap", na=True), _row("static", "a", "no_depth", 0.5),
             _row("static", "a", "colmap_global", 0.4)]
     assert e2e.goal_subject(rows) == "no_depth"
+    assert e2e.goal_subject([*rows, _row("static", "a", "default", 0.3)]) == "default"
     (ate,) = [x for x in e2e.goal_checks(rows, "no_depth") if x["goal"].startswith("ATE")]
     assert ate["met"] is False
     (na,) = [x for x in e2e.goal_checks(rows, "datap") if x["goal"].startswith("ATE")]
