@@ -301,8 +301,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
     rejected = np.zeros(N, bool)  # tracks dropped after BA (see _reject_tracks)
-    # the state after the last pass that got through BA: a recalibration pass that fails
-    # (cat.mp4: positioning collapsed at the refined focal, 6 % from the first) keeps it
+    # the state after the last pass that got through BA: a recalibration pass whose
+    # positioning collapses (cat.mp4, at a refined focal 6 % from the first) keeps it
     # rather than ending rotation-only
     previous: tuple | None = None
     for calibration_pass in range(max(passes, 1)):
@@ -342,10 +342,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 n_parallax >= opts.motion.min_parallax_pairs
                 and n_parallax >= opts.motion.min_parallax_pair_fraction * len(valid))
         if not translation_observable:
-            if previous is not None:
-                (R, t, camera, rejected, graph, root, R_averaged,
-                 camera_averaged) = _keep_previous_pass(previous, stats, "no parallax")
-                break
+            # (also on a recalibration pass: no parallax at the refined focal is evidence
+            # of a rotation, not a failed optimisation; DAVIS camel)
             return _rotation_result(ts, static, camera, focal_source, given, R, graph, run,
                                     stats, opts)
 
