@@ -13,11 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import open3d.core as o3c
 
 __all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edges",
+           "median_depth",
            "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
 
 Progress = Callable[[int], None]  # called with the number of frames just done
+TSDF_BLOCK_RESOLUTION = 8  # voxels per block side: 16 spends time on empty voxels
+TSDF_MIN_WEIGHT = 1.0  # surface voxels seen by at least one frame, as the legacy volume
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,24 @@ def align_depth_scale_shift(depth: np.ndarray, target_z: np.ndarray,
     return float(scale), float(shift), inlier
 
 
+def _new_grid(voxel: float) -> o3d.t.geometry.VoxelBlockGrid:
+    """An empty TSDF grid with colour. Open3D's tensor VoxelBlockGrid rather than the
+    legacy ScalableTSDFVolume: the same TSDF in less time and memory (docs/benchmarks.md,
+    Fusion); its hash map grows past the initial block count by itself."""
+    return o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
+        ((1), (1), (3)), voxel, TSDF_BLOCK_RESOLUTION, 1000, o3c.Device("CPU:0"))
+
+
+def median_depth(depths: np.ndarray, step_px: int = 4) -> float:
+    """Median of the valid (finite, positive) depth of depths [T, H, W], from every
+    step_px-th pixel (a full-resolution mask and copy of 1,000 frames of 480x360 would
+    take 0.9 GB); NaN when there is none."""
+    sample = np.asarray(depths[:, ::step_px, ::step_px], np.float32)
+    valid = sample[np.isfinite(sample) & (sample > 0)]
+    return float(np.median(valid)) if valid.size else float("nan")
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
                 mask: np.ndarray | None = None, stride_px: int = 1
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -150,39 +172,44 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
     progress(1) is called after each frame.
     """
     t, h, w = depths.shape
-    valid_depth = depths[np.isfinite(depths) & (depths > 0)]
-    if valid_depth.size == 0:
+    median = median_depth(depths)
+    if not np.isfinite(median):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    median = float(np.median(valid_depth))
     voxel = options.voxel_frac * median
-    intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    depth_max = options.max_depth_frac * median
+    intrinsic = o3c.Tensor(np.asarray(K, np.float64))
     chunk = options.chunk_frames or t
     points, colors = [], []
-    volume = None
+    grid = None
     for i in range(t):
         if progress is not None:
             progress(1)
-        if volume is None:
-            volume = o3d.pipelines.integration.ScalableTSDFVolume(
-                voxel_length=voxel, sdf_trunc=options.trunc_voxels * voxel,
-                color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+        if grid is None:
+            grid = _new_grid(voxel)
+        keep = None
         if np.all(np.isfinite(world_from_cam[i])):
-            keep = static_masks[i] & np.isfinite(depths[i])
+            keep = static_masks[i] & np.isfinite(depths[i]) & (depths[i] < depth_max)
             if options.edge_rel > 0:
                 keep &= ~depth_edges(depths[i], options.edge_rel)
-            depth = np.where(keep, depths[i], 0.0)
-            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(frames[i])),
-                o3d.geometry.Image(depth.astype(np.float32)), depth_scale=1.0,
-                depth_trunc=options.max_depth_frac * median, convert_rgb_to_intensity=False)
-            volume.integrate(rgbd, intrinsic, np.linalg.inv(world_from_cam[i]))
-        if (i + 1) % chunk == 0 or i == t - 1:
-            cloud = volume.extract_point_cloud()
+        if keep is not None and keep.any():  # the grid refuses a frame touching no block
+            depth = o3d.t.geometry.Image(o3c.Tensor(np.where(keep, depths[i], 0.0)
+                                                    .astype(np.float32)))
+            color = o3d.t.geometry.Image(o3c.Tensor(frames[i].astype(np.float32) / 255.0))
+            extrinsic = o3c.Tensor(np.linalg.inv(world_from_cam[i]))
+            blocks = grid.compute_unique_block_coordinates(
+                depth, intrinsic, extrinsic, 1.0, depth_max, options.trunc_voxels)
+            grid.integrate(blocks, depth, color, intrinsic, intrinsic, extrinsic, 1.0,
+                           depth_max, options.trunc_voxels)
+        if ((i + 1) % chunk == 0 or i == t - 1) and grid.hashmap().size() > 0:
+            cloud = grid.extract_point_cloud(TSDF_MIN_WEIGHT).to_legacy()
             if chunk < t and len(cloud.points):  # overlapping chunks: kept small, merged
                 cloud = cloud.voxel_down_sample(voxel)  # by the caller's clean_cloud
             points.append(np.asarray(cloud.points).reshape(-1, 3))
-            colors.append(np.asarray(cloud.colors).reshape(-1, 3))
-            volume = None
+            colors.append(np.clip(np.asarray(cloud.colors).reshape(-1, 3), 0.0, 1.0))
+        if (i + 1) % chunk == 0:
+            grid = None
+    if not points:
+        return np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(points), np.concatenate(colors)
 
 

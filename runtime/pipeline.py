@@ -247,7 +247,9 @@ class Pipeline:
                              "found): the frames look untextured or blank")
         n = received[0]
         work = store["work"][:n]  # [T, h, w, 3]
-        depth_maps = store.pop("depth")[:n].astype(np.float32) if "depth" in store else None
+        # float16 as stored: a float32 copy of 1,000 frames of 480x360 held through the SfM
+        # is 0.7 GB; fusion reads one frame at a time
+        depth_maps = store.pop("depth")[:n] if "depth" in store else None
         tracks_work = _scale_xy(stream.tracks, read_size, work_size)  # [N, T, 2]
 
         start = time.perf_counter()

@@ -34,6 +34,7 @@ from .fusion import (
     clean_cloud,
     dynamic_points,
     fuse_static,
+    median_depth,
 )
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
@@ -152,18 +153,17 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     progress(n) after each frame of each pass (2 T in all with dynamic points, else T).
     """
     options = options or FusionOptions()
-    usable = np.isfinite(aligned_depths)
-    # NaN depth is skipped per frame below: no whole-clip float64 copies (1,000 frames of
-    # 480x360 would take 1.4 GB each)
-    static_pts, static_col = fuse_static(frames, aligned_depths, ~dyn_masks & usable, K,
+    # NaN depth is skipped per frame inside: no whole-clip masks or copies here (1,000
+    # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
+    static_pts, static_col = fuse_static(frames, aligned_depths, ~dyn_masks, K,
                                          world_from_cam, options, progress)
-    finite = aligned_depths[usable]
-    if len(static_pts) and finite.size:
-        voxel = options.voxel_frac * float(np.median(finite))
-        static_pts, static_col = clean_cloud(static_pts, static_col, voxel, options)
+    median = median_depth(aligned_depths)
+    if len(static_pts) and np.isfinite(median):
+        static_pts, static_col = clean_cloud(static_pts, static_col,
+                                             options.voxel_frac * median, options)
     if options.dynamic:
         dyn_pts, dyn_col, dyn_frame = dynamic_points(
-            frames, aligned_depths, dyn_masks & usable, K, world_from_cam, options, progress)
+            frames, aligned_depths, dyn_masks, K, world_from_cam, options, progress)
     else:
         dyn_pts, dyn_col, dyn_frame = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int32)
     return SceneCloud(np.asarray(static_pts, np.float64), np.asarray(static_col, np.float64),
@@ -202,7 +202,7 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
     cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
     ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
     cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
-    aligned, fit = align_frame_depths(inputs.depth.astype(np.float32, copy=False), inputs.tracks,
+    aligned, fit = align_frame_depths(inputs.depth, inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
                                       inputs.point_ok & ~inputs.is_dynamic, cam_from_world,
                                       options.max_align_residual)

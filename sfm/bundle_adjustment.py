@@ -786,8 +786,19 @@ def principal_point_std_px(R: np.ndarray, t: np.ndarray, points: np.ndarray, cam
         sigma_px: noise level per axis, pixels.
     Returns:
         [2] standard deviations of cx and cy, pixels.
+
+    With more than options.max_schur_frames posed frames the system is that of an evenly
+    spaced subset of them (the root kept): its S is dense, 0.25 GB at 940 frames and
+    quadratic beyond. Fewer observations can only widen the covariance, so the long-clip
+    answer errs towards holding the principal point.
     """
     posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    frames = np.flatnonzero(posed)
+    if frames.size > options.max_schur_frames:
+        subset = frames[np.round(np.linspace(0, frames.size - 1,
+                                             options.max_schur_frames)).astype(np.int64)]
+        posed = np.zeros_like(posed)
+        posed[np.r_[subset, root]] = True
     ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1) & (obs.weight > 0)
     sub = obs.subset(ok)
     prob = BAProblem(R, sub, np.unique(np.r_[sub.frame, root]), root, np.unique(sub.track),

@@ -105,17 +105,23 @@ class SchurPreconditioner:
         B = (J_pT @ J_c).tocsr()  # [3P, nc] = H_pc
         self.G = (Hpp_inv_sp @ B).tocsr()  # [3P, nc] = H_pp^-1 H_pc
         self.G_T = self.G.T  # CSC: its products with vectors need no conversion
+        # S is the one dense nc x nc array here (0.25 GB at 940 frames): built, symmetrised
+        # and damped in place, so that at most one more of its size lives at a time
         S = (J_c.T.tocsr() @ J_c).toarray()
         if P:
-            S -= _gram_chunked((self.Q @ B).tocsr(), chunk_entries)
-        S = 0.5 * (S + S.T)
+            _gram_chunked((self.Q @ B).tocsr(), chunk_entries, out=S, sign=-1.0)
+        S += S.T
+        S *= 0.5
         d = np.maximum(np.diag(S), 0.0)
         scale = max(float(d.max(initial=0.0)), 1e-300)
-        mu = damping
+        mu, added = damping, np.zeros_like(d)
+        diagonal = S.reshape(-1)[::nc + 1]  # a view: S's diagonal, writable
         for _ in range(8):
+            extra = mu * d + 1e-12 * mu * scale
+            diagonal += extra - added
+            added = extra
             try:
-                self.L = scipy.linalg.cholesky(S + np.diag(mu * d + 1e-12 * mu * scale),
-                                               lower=True)
+                self.L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
                 break
             except np.linalg.LinAlgError:
                 mu *= 100.0
@@ -191,15 +197,17 @@ def _block_diag(blocks: np.ndarray) -> csr_matrix:
     return csr_matrix((blocks.ravel(), (rows, cols)), shape=(B * k, B * k))
 
 
-def _gram_chunked(A: csr_matrix, chunk_entries: int) -> np.ndarray:
-    """A^T A as a dense array, from dense chunks of rows of A over their column span.
+def _gram_chunked(A: csr_matrix, chunk_entries: int, out: np.ndarray | None = None,
+                  sign: float = 1.0) -> np.ndarray:
+    """A^T A as a dense array (or out + sign A^T A, in place), from dense chunks of rows
+    of A over their column span.
 
     Rows are sorted by their first non-zero column, so a chunk of video tracks spans a
     window of frames; the columns present in most rows (the intrinsics) are added to every
     chunk.
     """
     n = A.shape[1]
-    out = np.zeros((n, n))
+    out = np.zeros((n, n)) if out is None else out
     A = A.tocsr()
     A.sort_indices()
     col_count = np.bincount(A.indices, minlength=n)
@@ -230,6 +238,9 @@ def _gram_chunked(A: csr_matrix, chunk_entries: int) -> np.ndarray:
         c0, c1 = int(lo[start]), int(hi[start:stop].max()) + 1
         cols = np.r_[np.arange(c0, max(c1, c0)), tail] if c1 > 0 else tail
         D = A[start:stop][:, cols].toarray()
-        out[np.ix_(cols, cols)] += D.T @ D
+        block = D.T @ D
+        if sign != 1.0:
+            block *= sign
+        out[np.ix_(cols, cols)] += block
         start = stop
     return out

@@ -156,3 +156,23 @@ def test_column_split_matches_slicing():
     other.indices[0] = (other.indices[0] + 1) % 12  # same counts per row, other columns
     with pytest.raises(ValueError, match="pattern changed"):
         split(other)
+
+
+def test_principal_point_std_of_a_frame_subset_is_no_smaller():
+    from dataclasses import replace
+
+    from sfm.bundle_adjustment import principal_point_std_px
+
+    prob, x, t = _problem(loss="linear", refine_pp=True)
+    R, t_all, X, fx, _ = prob.unpack(x, t)
+    cam = Camera(prob.camera.width, prob.camera.height, fx, fx, *prob.principal_point(x))
+    points = np.full((50, 3), np.nan)
+    points[prob.tracks] = X
+    opts = BundleAdjustmentOptions(loss="linear", refine_principal_point=True,
+                                   principal_point_prior=0.0)
+    full = principal_point_std_px(R, t_all, points, cam, prob.obs, 0, opts, 0.5)
+    # 8 posed frames, at most 5 used: the covariance of fewer observations is wider
+    few = principal_point_std_px(R, t_all, points, cam, prob.obs, 0,
+                                 replace(opts, max_schur_frames=5), 0.5)
+    assert np.all(np.isfinite(few)) and np.all(few >= full - 1e-9)
+    assert np.any(few > 1.01 * full)
