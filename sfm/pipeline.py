@@ -700,7 +700,7 @@ def _static_result(ts: TrackSet, camera: Camera, focal_source: str, graph: ViewG
         focal_source = "default"  # nothing moved: no two-view evidence about the focal
     message = (f"static camera: no frame pair moves the static points by "
                f"{stats['max_pair_flow_px']:.2f} px or more; identity poses, no 3D points")
-    logger.warning(message)
+    logger.info(message)  # the caller reports the result (see _rotation_result)
     return Reconstruction(cam_from_world=np.tile(np.eye(4), (T, 1, 1)), camera=camera,
                           points=points, point_inlier=inl, point_error_px=err,
                           observation_inlier=obs_inl, registered=np.ones(T, bool),
@@ -754,7 +754,10 @@ def _rotation_result(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sou
         f"{stats['num_valid_pairs_after_rotation_filter']} frame pairs show parallax")
     message = (f"pure rotation: {why}; rotations and f = {camera.fx:.1f} px ({focal_source}), "
                "camera centres left at the origin, no 3D points")
-    logger.warning(message)
+    # info, not warning: the focal search's subset reconstructions end here too, and the
+    # caller reports the final result's message (datap-run printed this line on clips
+    # that ended "ok")
+    logger.info(message)
     return Reconstruction(cam_from_world=cam_from_world, camera=camera, points=points,
                           point_inlier=inl, point_error_px=err, observation_inlier=obs_inl,
                           registered=posed, status="pure_rotation", message=message,

@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+# scipy.special's chdtrc is scipy.stats.chi2.sf without importing scipy.stats (0.45 s of
+# every datap-run's start)
+from scipy.special import chdtrc
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
            "noise_sigma_px", "inconsistent_tracks"]
@@ -144,7 +146,7 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
     if not np.isfinite(sigma) or sigma <= 0:
         return rejected, sigma
     for _ in range(1 if fixed else max(opts.num_sigma_iterations, 1)):
-        p = chi2.sf(sq / sigma**2, dof)
+        p = chdtrc(dof, sq / sigma**2)
         rejected = (count >= 2) & (p < opts.max_p_value)
         if fixed:
             break
@@ -156,7 +158,7 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
     tested = int((count >= 2).sum())
     cap = int(opts.max_reject_fraction * tested)
     if rejected.sum() > cap:
-        p = np.where(rejected, chi2.sf(sq / sigma**2, dof), np.inf)
+        p = np.where(rejected, chdtrc(dof, sq / sigma**2), np.inf)
         keep_rejected = np.zeros(num_tracks, bool)
         # lowest p first; -log p ranks the underflowed zeros by their chi-square excess
         score = np.where(p > 0, -np.log(np.maximum(p, 1e-300)), np.inf)
