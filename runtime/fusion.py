@@ -20,7 +20,7 @@ __all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edg
            "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
 
 Progress = Callable[[int], None]  # called with the number of frames just done
-TSDF_BLOCK_RESOLUTION = 8  # voxels per block side: 16 spends time on empty voxels
+TSDF_BLOCK_RESOLUTION = 8  # voxels per block side (16: about as fast, a little more memory)
 TSDF_MIN_WEIGHT = 1.0  # surface voxels seen by at least one frame, as the legacy volume
 
 
