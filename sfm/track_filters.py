@@ -5,9 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-# scipy.special's chdtrc is scipy.stats.chi2.sf without importing scipy.stats (0.45 s of
-# every datap-run's start)
-from scipy.special import chdtrc
+from scipy.special import chdtrc  # = scipy.stats.chi2.sf, without scipy.stats' 0.45 s import
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
            "noise_sigma_px", "inconsistent_tracks"]
