@@ -118,9 +118,9 @@ def test_schur_and_block_jacobi_reach_the_same_cost():
         bundle_adjust(R0, t0, X0, cam, obs, 0, BundleAdjustmentOptions(preconditioner="ilu"))
 
 
-def test_principal_point_std_matches_the_dense_covariance():
-    from sfm.bundle_adjustment import principal_point_std_px
-
+def _pp_solution():
+    """A BA problem with the principal point refined, at its packed start: (prob, R,
+    t [T, 3], points [50, 3] NaN outside the problem, camera, options without a prior)."""
     prob, x, t = _problem(loss="linear", refine_pp=True)
     R, t_all, X, fx, _ = prob.unpack(x, t)
     cam = Camera(prob.camera.width, prob.camera.height, fx, fx, *prob.principal_point(x))
@@ -128,6 +128,13 @@ def test_principal_point_std_matches_the_dense_covariance():
     points[prob.tracks] = X
     opts = BundleAdjustmentOptions(loss="linear", refine_principal_point=True,
                                    principal_point_prior=0.0)
+    return prob, R, t_all, points, cam, opts
+
+
+def test_principal_point_std_matches_the_dense_covariance():
+    from sfm.bundle_adjustment import principal_point_std_px
+
+    prob, R, t_all, points, cam, opts = _pp_solution()
     std = principal_point_std_px(R, t_all, points, cam, prob.obs, 0, opts, 0.5)
     ref = BAProblem(R, prob.obs, np.arange(8), 0, prob.tracks, cam, True, False, False,
                     "linear", 1.0, refine_principal_point=True)
@@ -163,13 +170,7 @@ def test_principal_point_std_of_a_frame_subset_is_no_smaller():
 
     from sfm.bundle_adjustment import principal_point_std_px
 
-    prob, x, t = _problem(loss="linear", refine_pp=True)
-    R, t_all, X, fx, _ = prob.unpack(x, t)
-    cam = Camera(prob.camera.width, prob.camera.height, fx, fx, *prob.principal_point(x))
-    points = np.full((50, 3), np.nan)
-    points[prob.tracks] = X
-    opts = BundleAdjustmentOptions(loss="linear", refine_principal_point=True,
-                                   principal_point_prior=0.0)
+    prob, R, t_all, points, cam, opts = _pp_solution()
     full = principal_point_std_px(R, t_all, points, cam, prob.obs, 0, opts, 0.5)
     # 8 posed frames, at most 5 used: the covariance of fewer observations is wider
     few = principal_point_std_px(R, t_all, points, cam, prob.obs, 0,
