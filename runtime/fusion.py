@@ -188,7 +188,7 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
             grid = _new_grid(voxel)
         keep = None
         if np.all(np.isfinite(world_from_cam[i])):
-            keep = static_masks[i] & np.isfinite(depths[i]) & (depths[i] < depth_max)
+            keep = static_masks[i] & (depths[i] > 0) & (depths[i] < depth_max)  # NaN: no
             if options.edge_rel > 0:
                 keep &= ~depth_edges(depths[i], options.edge_rel)
         if keep is not None and keep.any():  # the grid refuses a frame touching no block

@@ -64,6 +64,25 @@ def test_fused_static_cloud_lies_on_the_true_surface(clip, chunk_frames):
     assert np.median(distance) < 0.01 * median_depth
 
 
+def test_frames_without_usable_depth_are_skipped_not_fatal(clip):
+    """Open3D's voxel grid raises on a frame that touches no block: such frames (all
+    zero, all NaN, all masked, unposed) are skipped, and a chunk of only such frames adds
+    nothing."""
+    depth = clip.depth.astype(np.float32).copy()
+    depth[0] = 0.0
+    depth[1] = np.nan
+    static = ~clip.masks
+    static[2] = False
+    poses = clip.world_from_cam.copy()
+    poses[3] = np.nan
+    points, _ = fuse_static(clip.frames, depth, static, clip.K, poses,
+                            FusionOptions(chunk_frames=4))  # the first chunk fuses nothing
+    distance, _ = cKDTree(_gt_surface(clip, static=True)).query(points)
+    assert len(points) > 2000 and np.median(distance) < 0.01 * float(np.median(clip.depth))
+    empty, colors = fuse_static(clip.frames[:4], depth[:4], static[:4], clip.K, poses[:4])
+    assert empty.shape == (0, 3) and colors.shape == (0, 3)
+
+
 def test_dynamic_points_lie_on_their_frames_movers(clip):
     pts, cols, frame = dynamic_points(clip.frames, clip.depth, clip.masks, clip.K,
                                       clip.world_from_cam, FusionOptions(dynamic_stride_px=1))
