@@ -48,8 +48,9 @@ class FusionOptions:
     #                              difference counts as one mask radius; 0: image only
     dynamic: bool = True  # add the per-frame points of the dynamic regions
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
-    #                         memory stays bounded on long clips (one volume of a 48-frame
-    #                         320x240 clip takes 1.5 GB); 0: one volume for the whole clip
+    #                         memory stays bounded on long clips (the grid grows with the
+    #                         surface it has seen; the legacy volume of one 48-frame 320x240
+    #                         clip took 1.5 GB); 0: one volume for the whole clip
 
     def __post_init__(self) -> None:
         for name in ("voxel_frac", "trunc_voxels", "max_depth_frac", "outlier_std_ratio"):
