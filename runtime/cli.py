@@ -133,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "give better poses than the current DATAP checkpoint) or the "
                              "DATAP network")
     parser.add_argument("--tracks", type=int, default=768, help="tracks alive at a time")
+    parser.add_argument("--no-still-test", action="store_true",
+                        help="do not test whether the camera is still (by default, when the "
+                             "background does not move at all, every track that moves is "
+                             "dynamic)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
     parser.add_argument("--save-depth", action="store_true",
@@ -169,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             segmentation=args.segmentation or ("learned" if args.tracker == "datap"
                                                else "epipolar"),
             intrinsics=_parse_intrinsics(args.intrinsics) if args.intrinsics else None,
-            resize_long_side=args.resize)
+            resize_long_side=args.resize,
+            **({"static_camera_test": None} if args.no_still_test else {}))
         if args.demo:
             return _run_demo(args, options)
         if args.input is None:

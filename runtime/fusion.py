@@ -7,16 +7,20 @@ OpenCV camera axes, `world_from_cam` [T, 4, 4] camera-to-world, depth = z-depth.
 
 from __future__ import annotations
 
+import importlib
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
-import open3d.core as o3c
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 __all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edges",
-           "median_depth",
+           "median_depth", "preload_open3d",
            "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
 
 Progress = Callable[[int], None]  # called with the number of frames just done
@@ -106,10 +110,43 @@ def align_depth_scale_shift(depth: np.ndarray, target_z: np.ndarray,
     return float(scale), float(shift), inlier
 
 
+_preload: list[threading.Thread] = []
+_preload_lock = threading.Lock()
+
+
+def preload_open3d() -> None:
+    """Start importing Open3D in a background thread (once per process).
+
+    `import open3d` takes 2-2.5 s here, most of it open3d.ml pulling in scikit-learn; a
+    pipeline starts it before tracking, whose OpenCV and onnxruntime calls release the GIL,
+    so that fusion finds it loaded. `_open3d` joins the thread.
+    """
+    with _preload_lock:
+        if not _preload:
+            thread = threading.Thread(target=importlib.import_module, args=("open3d",),
+                                      name="preload-open3d", daemon=True)
+            thread.start()
+            _preload.append(thread)
+
+
+def _open3d():
+    """The open3d module, imported on first use (see preload_open3d)."""
+    with _preload_lock:
+        pending = list(_preload)
+    for thread in pending:
+        thread.join()
+    import open3d
+    import open3d.core  # noqa: F401  (o3d.core.Tensor below)
+
+    return open3d
+
+
 def _new_grid(voxel: float) -> o3d.t.geometry.VoxelBlockGrid:
     """An empty TSDF grid with colour. Open3D's tensor VoxelBlockGrid rather than the
     legacy ScalableTSDFVolume: the same TSDF in less time and memory (docs/benchmarks.md,
     Fusion); its hash map grows past the initial block count by itself."""
+    o3d = _open3d()
+    o3c = o3d.core
     return o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
         ((1), (1), (3)), voxel, TSDF_BLOCK_RESOLUTION, 1000, o3c.Device("CPU:0"))
@@ -178,6 +215,8 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
         return np.zeros((0, 3)), np.zeros((0, 3))
     voxel = options.voxel_frac * median
     depth_max = options.max_depth_frac * median
+    o3d = _open3d()
+    o3c = o3d.core
     intrinsic = o3c.Tensor(np.asarray(K, np.float64))
     chunk = options.chunk_frames or t
     points, colors = [], []
@@ -219,6 +258,7 @@ def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,
     """Voxel-downsample (voxel in scene units) and drop statistical outliers."""
     if len(points) == 0:
         return points, colors
+    o3d = _open3d()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     cloud.colors = o3d.utility.Vector3dVector(colors)
     cloud = cloud.voxel_down_sample(voxel)

@@ -28,11 +28,12 @@ from tqdm import tqdm
 
 import sfm
 
-from .fusion import FusionOptions
+from .fusion import FusionOptions, preload_open3d
 from .lk_backend import LkTracker
 from .results import Result
 from .scene_fusion import FusionInputs, fuse_inputs, mask_radius_for
 from .sessions import ModelsMissingError, OnnxTracker
+from .static_camera import StaticCameraOptions, detect_static_camera
 from .streaming import StreamOptions, track_stream
 from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
 from .windows import image_to_model
@@ -62,7 +63,8 @@ class PipelineOptions:
     length is estimated. model_dir: the exported models (default: the ones shipped in the
     package). fuse: build the cloud. resize_long_side: frames are shrunk to this long side
     as they are read (less memory and decoding work on big videos); results are still
-    reported in input pixels.
+    reported in input pixels. static_camera_test: before segmentation, test whether the
+    camera is still (runtime.static_camera); if so, every track that moves is dynamic.
     """
 
     num_tracks: int = 768
@@ -78,6 +80,7 @@ class PipelineOptions:
     resample: bool = True
     resize_long_side: int | None = None  # shrink frames when reading; results in input px
     fusion: FusionOptions = FusionOptions()
+    static_camera_test: StaticCameraOptions | None = StaticCameraOptions()
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -212,6 +215,8 @@ class Pipeline:
         tracker = self.tracker(read_size)
         work_size = tuple(tracker.input_size)
         depth = self.depth_provider()
+        if opts.fuse:
+            preload_open3d()  # loads while the frames are tracked (fusion needs it last)
         # filled in place, one frame at a time: lists plus a final np.stack would hold
         # every frame twice at the peak (1,000 frames of 480x360: 0.5 GB each time)
         store: dict[str, np.ndarray] = {}
@@ -301,6 +306,14 @@ class Pipeline:
                  input_size: tuple[int, int], work_size: tuple[int, int],
                  info: dict) -> tuple[np.ndarray, str]:
         """[N] dynamic probability of each track, and the mode that produced it."""
+        if self.options.static_camera_test is not None:
+            still = detect_static_camera(stream.tracks, stream.visible, input_size,
+                                         self.options.static_camera_test)
+            info["static_camera_test"] = still.to_dict()
+            if still.still:
+                log.info("still camera: %.0f %% of the long tracks do not move; the %d that "
+                         "do are dynamic", 100 * still.fraction, int(still.dynamic.sum()))
+                return still.dynamic.astype(np.float64), "static_camera"
         mode = self.options.segmentation
         if mode == "tracker":
             return stream.dynamic, mode

@@ -212,7 +212,9 @@ def global_positioning(
             best_score, best = score, (t, X, z, err)
         sigma = opts.robust_scales_px[min(it, len(opts.robust_scales_px) - 1)]
         robust = np.where(z > 0, 1.0 / (1.0 + (err / sigma) ** 2), 0.0)
-        z_floor = 1e-3 * np.median(z[z > 0]) if (z > 0).any() else 1.0
+        # depths are in units of their mean magnitude here: the absolute floor keeps 1/z^2
+        # finite when the positive depths are denormal (a collapsing solution, clips/pillow)
+        z_floor = max(1e-3 * np.median(z[z > 0]), 1e-6) if (z > 0).any() else 1.0
         zpos = np.maximum(np.where(z > 0, z, 1.0), z_floor)
         s = obs.weight[use] * robust / zpos**2
         logger.debug("positioning iter %d: median error %.3f px, %.1f%% inliers (sigma %.1f px)",

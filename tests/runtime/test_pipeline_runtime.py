@@ -82,3 +82,39 @@ def test_bad_inputs_are_input_errors(easy_clip):
         PipelineOptions(segmentation="magic")
     with pytest.raises(ValueError, match="tracker"):
         PipelineOptions(tracker="sift")
+
+
+def _still_camera_frames(num_frames: int = 24) -> tuple[np.ndarray, tuple[int, int]]:
+    """A still camera: a fixed textured background, and a textured square covering most of
+    the frame that slides across it (box.mp4-like); returns frames and the square's size."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    H, W, side = 240, 320, 170
+    background = cv2.GaussianBlur(rng.uniform(0, 255, (H, W, 3)).astype(np.float32), (0, 0), 2)
+    square = cv2.GaussianBlur(rng.uniform(0, 255, (side, side, 3)).astype(np.float32), (0, 0), 2)
+    frames = []
+    for t in range(num_frames):
+        frame = background.copy()
+        x, y = 20 + 4 * t, 30 + t
+        frame[y:y + side, x:x + side] = square
+        frames.append(np.clip(frame, 0, 255).astype(np.uint8))
+    return np.stack(frames), (side, side)
+
+
+def test_a_still_camera_with_a_dominant_mover_is_reported_still():
+    frames, _ = _still_camera_frames()
+    result = _lk_pipeline().run(frames, fps=24, progress=False)
+    assert result.status == "static_camera"
+    assert result.info["segmentation"] == "static_camera"
+    assert result.info["static_camera_test"]["still"]
+    # the tracks that start on the square (x 20-190, y 30-200 at frame 0) are dynamic
+    q = result.query_frame == 0
+    start = result.tracks[q, 0]
+    inside = ((start[:, 0] > 30) & (start[:, 0] < 180) & (start[:, 1] > 40)
+              & (start[:, 1] < 190))
+    assert inside.sum() > 20 and result.is_dynamic[q][inside].mean() > 0.9
+    far = (start[:, 0] > 290) | (start[:, 1] > 228)  # background the square never covers
+    assert far.sum() > 5 and result.is_dynamic[q][far].mean() < 0.1
+    off = _lk_pipeline(static_camera_test=None).run(frames, fps=24, progress=False)
+    assert off.info["segmentation"] == "epipolar" and "static_camera_test" not in off.info
