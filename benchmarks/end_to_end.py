@@ -78,6 +78,7 @@ OUR_VARIANTS: dict[str, dict[str, Any]] = {
     "no_depth": dict(_DATAP, depth="none"),
     "depth": dict(_DATAP, depth="builtin", consistent_depth=False),
     "consistent_depth": dict(_DATAP, depth="builtin", consistent_depth=True),
+    "no_still_test": dict(static_camera_test=None),  # the default without runtime.static_camera
 }
 COLMAP_VARIANTS = ("colmap_global", "colmap_incremental")
 DEFAULT_VARIANTS = (*OUR_VARIANTS, *COLMAP_VARIANTS)
@@ -304,6 +305,7 @@ class ClipInput:
     fps: float
     gt_tum: Path | None = None  # camera-to-world GT poses
     masks_dir: Path | None = None  # DAVIS masks, named like the frames (png)
+    video: Path | None = None  # static-camera clips: the source video (for its background)
     colmap_options: dict[str, Any] | None = None
 
 
@@ -354,6 +356,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
         pts = result.sfm_points if len(result.points) == 0 else result.points
         row["spread"] = camera_centre_spread(result.world_from_cam[reg], pts)
         row["failed"] = not (row["spread"] <= STATIC_SPREAD_MAX)
+        if clip.video is not None:
+            row.update(still_camera_rates(result, clip))
     if clip.masks_dir is not None:
         masks = _read_masks(clip.frames_dir, clip.masks_dir, result.image_size)
         row["dyn_precision"], row["tracks_dynamic"] = dynamic_precision(
@@ -365,6 +369,44 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
         row["preview"] = str(preview_path.relative_to(ROOT) if preview_path.is_relative_to(ROOT)
                              else preview_path)
     return row
+
+
+def still_camera_rates(result, clip: ClipInput) -> dict[str, Any]:
+    """Static-camera labels as benchmarks/motion_seg.py makes them: the foreground of the
+    first frame against the video's median background (every 5th frame); tracks starting
+    in frame 0 inside the eroded foreground are moving, those outside it dilated by 10 px
+    background. Returns the rates of moving tracks called dynamic and of background tracks
+    called static, and both counts."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(clip.video))
+    sample, i = [], 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        if i % 5 == 0:
+            sample.append(frame)
+        i += 1
+    cap.release()
+    first = cv2.imread(str(clip.frames_dir / list_frames(clip.frames_dir)[0]))
+    h, w = first.shape[:2]
+    background = np.median(np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA)
+                                     for f in sample]), axis=0).astype(np.float32)
+    fg = (np.abs(first.astype(np.float32) - background).max(-1) > 30).astype(np.uint8)
+    fg = cv2.morphologyEx(cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3))),
+                          cv2.MORPH_CLOSE, np.ones((9, 9)))
+    inner = cv2.erode(fg, np.ones((5, 5), np.uint8)) > 0
+    outer = cv2.dilate(fg, np.ones((21, 21), np.uint8)) > 0
+    W, H = result.image_size
+    start = result.query_frame == 0
+    xy = np.round(result.tracks[start, 0] * [w / W, h / H]).astype(int)
+    ok = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    xy, dyn = xy[ok], result.is_dynamic[start][ok]
+    moving, bg = inner[xy[:, 1], xy[:, 0]], ~outer[xy[:, 1], xy[:, 0]]
+    return dict(moving_called_dynamic=float(dyn[moving].mean()) if moving.any() else math.nan,
+                background_called_static=float((~dyn[bg]).mean()) if bg.any() else math.nan,
+                moving_tracks=int(moving.sum()), background_tracks=int(bg.sum()))
 
 
 def _read_masks(frames_dir: Path, masks_dir: Path, size: tuple[int, int]) -> np.ndarray:
@@ -429,6 +471,8 @@ def run_colmap_both(clip: ClipInput, work_dir: Path, mappers: Sequence[str]) -> 
             row.update(registered=f"{len(idx)}/{T}", registered_fraction=len(idx) / T,
                        spread=camera_centre_spread(poses, pts) if len(idx) else math.nan)
             row["failed"] = not (row["spread"] <= STATIC_SPREAD_MAX)
+        if clip.video is not None:
+            row.update(still_camera_rates(result, clip))
             row["status"] = "ok" if len(idx) else "no model"
             rows.append(row)
             continue
@@ -527,7 +571,7 @@ def real_clips(sets: Sequence[str], num_frames: int, work_dir: Path,
             for video in sorted((real_dir / "static_camera").iterdir()):
                 frames = extract_video(video, work_dir / "static_camera" / video.stem,
                                        num_frames, stride=3)
-                out.append(ClipInput("static_camera", video.stem, frames, 10.0))
+                out.append(ClipInput("static_camera", video.stem, frames, 10.0, video=video))
         elif name == "davis":
             for seq in sorted((real_dir / "davis").iterdir()):
                 frames = link_frames(seq / "frames", work_dir / "davis" / seq.name, num_frames)
@@ -558,7 +602,9 @@ CLIP_COLUMNS: tuple[Column, ...] = (
 STATIC_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
     ("registered", "registered", ""), ("spread", "centre spread / depth", ".4f"),
-    ("failed_str", "moved?", ""), ("wall_s", "wall (s)", ".1f"), ("note", "note", ""),
+    ("failed_str", "moved?", ""), ("moving_called_dynamic", "moving -> dynamic", ".3f"),
+    ("background_called_static", "background -> static", ".3f"), ("wall_s", "wall (s)", ".1f"),
+    ("note", "note", ""),
 )
 REAL_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),

@@ -164,3 +164,38 @@ def test_all_goals_adds_the_baseline_and_the_table_shows_both():
     assert ate == {"datap": False, "baseline": True}
     text = e2e.render_tables(rows, e2e.aggregate_rows(rows), goals, "datap")
     assert text.count("ATE no worse than COLMAP global: yes") == 1
+
+
+def test_still_camera_rates_from_the_median_background(tmp_path):
+    import types
+
+    import cv2
+
+    from benchmarks.end_to_end import ClipInput, still_camera_rates
+
+    rng = np.random.default_rng(0)
+    background = rng.integers(0, 60, (120, 160, 3), dtype=np.uint8)
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
+    for t in range(30):
+        frame = background.copy()
+        if t < 5:  # a bright square over (20..60, 30..70) at the start only
+            frame[30:70, 20:60] = 250
+        writer.write(frame)
+    writer.release()
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    first = background.copy()
+    first[30:70, 20:60] = 250
+    cv2.imwrite(str(frames / "000000.png"), first)
+    # tracks in pixels of a 2x larger input: two on the square, three on the background
+    xy0 = np.array([[80, 100], [60, 80], [250, 200], [300, 40], [200, 220]], float)
+    result = types.SimpleNamespace(
+        image_size=(320, 240), query_frame=np.array([0, 0, 0, 0, 0]),
+        tracks=np.repeat(xy0[:, None], 3, axis=1),
+        is_dynamic=np.array([True, False, False, False, True]))
+    clip = ClipInput("static_camera", "clip", frames, 10.0, video=video)
+    rates = still_camera_rates(result, clip)
+    assert rates["moving_tracks"] == 2 and rates["background_tracks"] == 3
+    assert rates["moving_called_dynamic"] == 0.5
+    assert rates["background_called_static"] == pytest.approx(2 / 3)
