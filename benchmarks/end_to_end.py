@@ -471,8 +471,6 @@ def run_colmap_both(clip: ClipInput, work_dir: Path, mappers: Sequence[str]) -> 
             row.update(registered=f"{len(idx)}/{T}", registered_fraction=len(idx) / T,
                        spread=camera_centre_spread(poses, pts) if len(idx) else math.nan)
             row["failed"] = not (row["spread"] <= STATIC_SPREAD_MAX)
-        if clip.video is not None:
-            row.update(still_camera_rates(result, clip))
             row["status"] = "ok" if len(idx) else "no model"
             rows.append(row)
             continue
