@@ -307,7 +307,8 @@ class Pipeline:
                  info: dict) -> tuple[np.ndarray, str]:
         """[N] dynamic probability of each track, and the mode that produced it."""
         if self.options.static_camera_test is not None:
-            still = detect_static_camera(stream.tracks, stream.visible, input_size,
+            # in the pixels the tracker worked at: its drift is a fraction of those
+            still = detect_static_camera(tracks_work, stream.visible, work_size,
                                          self.options.static_camera_test)
             info["static_camera_test"] = still.to_dict()
             if still.still:

@@ -10,9 +10,11 @@ is still when enough long tracks are stationary and they are spread over the ima
 car bonnet or a logo in a moving-camera video is stationary too, but confined to a band or
 a corner).
 
-Measured on datap-run's LK tracks (48 frames): box.mp4 18 % stationary tracks; every
-moving-camera clip we have (generated, KITTI, DAVIS, in-the-wild) at most 0.8 %
-(docs/benchmarks.md, seventh session).
+Pixel thresholds are in the pixels of the tracks given: the pipeline passes its tracks at
+the resolution it tracked at (the work size, long side at most 480 px). Measured there on
+datap-run's LK tracks (48 frames, docs/benchmarks.md, seventh session): box.mp4 23 % of the
+long tracks stationary, vtest.avi 93 %; every moving-camera clip we have (12 generated,
+KITTI 06, the 4 DAVIS and 7 in-the-wild clips) at most 0.4 %.
 """
 
 from __future__ import annotations
@@ -41,8 +43,11 @@ class StaticCameraOptions:
     #: ... spread over the image: their bounding box covers this fraction of the width and
     #: of the height
     min_extent: float = 0.5
-    #: with a still camera, tracks moving more than this are dynamic (tracker noise below)
-    dynamic_excursion_px: float = 2.0
+    #: with a still camera, tracks moving more than this are dynamic (below: tracker drift;
+    #: box.mp4 at 1.5 / 3 / 4.5 px: moving tracks called dynamic 0.90 / 0.90 / 0.90,
+    #: background called static 0.60 / 0.81 / 0.89; vtest.avi: 0.69 / 0.63 / 0.50 and
+    #: 0.97 / 0.98 / 0.99)
+    dynamic_excursion_px: float = 3.0
 
 
 @dataclass
