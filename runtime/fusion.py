@@ -7,8 +7,6 @@ OpenCV camera axes, `world_from_cam` [T, 4, 4] camera-to-world, depth = z-depth.
 
 from __future__ import annotations
 
-import importlib
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +18,7 @@ if TYPE_CHECKING:
     import open3d as o3d
 
 __all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edges",
-           "median_depth", "preload_open3d",
+           "median_depth",
            "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
 
 Progress = Callable[[int], None]  # called with the number of frames just done
@@ -110,33 +108,12 @@ def align_depth_scale_shift(depth: np.ndarray, target_z: np.ndarray,
     return float(scale), float(shift), inlier
 
 
-_preload: list[threading.Thread] = []
-_preload_lock = threading.Lock()
-
-
-def preload_open3d() -> None:
-    """Start importing Open3D in a background thread (once per process).
-
-    `import open3d` takes 2-2.5 s here, most of it open3d.ml pulling in scikit-learn; a
-    pipeline starts it before tracking, whose OpenCV and onnxruntime calls release the GIL,
-    so that fusion finds it loaded. `_open3d` joins the thread.
-    """
-    with _preload_lock:
-        if not _preload:
-            thread = threading.Thread(target=importlib.import_module, args=("open3d",),
-                                      name="preload-open3d", daemon=True)
-            thread.start()
-            _preload.append(thread)
-
-
 def _open3d():
-    """The open3d module, imported on first use (see preload_open3d)."""
-    with _preload_lock:
-        pending = list(_preload)
-    for thread in pending:
-        thread.join()
+    """The open3d module, imported on first use: `import open3d` takes 2-2.5 s here (most
+    of it open3d.ml pulling in scikit-learn), which runs that never fuse (library use with
+    fuse=False, bad input, static cameras) should not pay."""
     import open3d
-    import open3d.core  # noqa: F401  (o3d.core.Tensor below)
+    import open3d.core  # noqa: F401  (o3d.core below)
 
     return open3d
 

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 import sfm
 
-from .fusion import FusionOptions, preload_open3d
+from .fusion import FusionOptions
 from .lk_backend import LkTracker
 from .results import Result
 from .scene_fusion import FusionInputs, fuse_inputs, mask_radius_for
@@ -215,8 +215,6 @@ class Pipeline:
         tracker = self.tracker(read_size)
         work_size = tuple(tracker.input_size)
         depth = self.depth_provider()
-        if opts.fuse:
-            preload_open3d()  # loads while the frames are tracked (fusion needs it last)
         # filled in place, one frame at a time: lists plus a final np.stack would hold
         # every frame twice at the peak (1,000 frames of 480x360: 0.5 GB each time)
         store: dict[str, np.ndarray] = {}
