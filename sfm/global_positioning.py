@@ -152,74 +152,78 @@ def global_positioning(
     robust = np.ones(M)
     t_prev, X_prev = t, X
     best_score, best = np.inf, None
-    for it in range(opts.num_iterations):
-        V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
-        tr_V = np.trace(V, axis1=1, axis2=2)
-        V += (1e-8 * np.maximum(tr_V, 1e-300))[:, None, None] * np.eye(3)
-        W = s[:, None, None] * np.einsum("mki,mkj->mij", c, a)  # [M, 3(t), 3(X)]
-        U = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", c, c), fr, T)
+    # An iterate collapsing onto the cameras has denormal depths and so infinite weights
+    # below; it scores inf / NaN and is never kept as the best. Its arithmetic stays as
+    # it is (a depth floor changed the answer on 6 of 27 end-to-end clips, 7th session),
+    # without printing floating-point warnings at the user (clips/pillow.mp4).
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        for it in range(opts.num_iterations):
+            V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
+            tr_V = np.trace(V, axis1=1, axis2=2)
+            V += (1e-8 * np.maximum(tr_V, 1e-300))[:, None, None] * np.eye(3)
+            W = s[:, None, None] * np.einsum("mki,mkj->mij", c, a)  # [M, 3(t), 3(X)]
+            U = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", c, c), fr, T)
 
-        L = np.linalg.cholesky(V)  # V = L L^T
-        Linv = np.linalg.inv(L)
-        Vinv = np.swapaxes(Linv, 1, 2) @ Linv
-        S = np.zeros((3 * F, 3 * F))
-        for k, fk in enumerate(frames_free):
-            S[3 * k:3 * k + 3, 3 * k:3 * k + 3] = U[fk]
-        B = W @ np.swapaxes(Linv[jj], 1, 2)  # W_o L_j^-T, [M, 3, 3]
-        order = np.argsort(jj, kind="stable")
-        starts = np.searchsorted(jj[order], np.arange(0, n_pts, opts.block_tracks))
-        bounds = list(starts) + [M]
-        for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True):
-            sel = order[b0:b1]
-            sel = sel[free[sel]]
-            if sel.size == 0:
-                continue
-            j0 = jj[order[b0]]
-            width = int(jj[sel].max() - j0 + 1)
-            Bd = np.zeros((3 * F, 3 * width))
-            rows = (3 * oc[sel])[:, None, None] + np.arange(3)[None, :, None]
-            cols = (3 * (jj[sel] - j0))[:, None, None] + np.arange(3)[None, None, :]
-            Bd[rows, cols] = B[sel]
-            S -= Bd @ Bd.T
-        S = 0.5 * (S + S.T)
-        if F == 0:
-            break
-        # min t^T S t subject to sum |c_i - c_root|^2 = sum |t_i|^2 = 1: smallest eigenvector
-        evals, evecs = np.linalg.eigh(S)
-        t = np.zeros((T, 3))
-        t[frames_free] = evecs[:, 0].reshape(F, 3)
-        WtT = _segment_sum(np.einsum("mij,mi->mj", W[free], t[fr[free]]), jj[free], n_pts)
-        X = -np.einsum("nij,nj->ni", Vinv, WtT)
-        z = np.einsum("mi,mi->m", Ro[:, 2], X[jj]) + t[fr, 2]
-        if np.sum(np.sign(z)) < 0:  # the eigenvector's sign: points in front of the cameras
-            t, X, z = -t, -X, -z
-        # report in a scale with mean absolute depth one
-        scale = float(np.mean(np.abs(z)))
-        if not (np.isfinite(scale) and scale > 1e-300):
-            # every point on its cameras: the system's trivial solution; keep the previous
-            # iterate (the caller checks it, see sfm.pipeline._check_positioning)
-            logger.debug("positioning iter %d: all depths zero, stopping", it)
-            t, X = t_prev, X_prev
-            break
-        t, X, z = t / scale, X / scale, z / scale
-        t_prev, X_prev = t, X
-        x_cam = np.einsum("mij,mj->mi", Ro, X[jj]) + t[fr]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)
-        err = np.where(z > 0, err, np.inf)
-        score = truncated_mean_sq(err, opts.selection_truncation_px, obs.weight[use])
-        if score < best_score:
-            best_score, best = score, (t, X, z, err)
-        sigma = opts.robust_scales_px[min(it, len(opts.robust_scales_px) - 1)]
-        robust = np.where(z > 0, 1.0 / (1.0 + (err / sigma) ** 2), 0.0)
-        # depths are in units of their mean magnitude here: the absolute floor keeps 1/z^2
-        # finite when the positive depths are denormal (a collapsing solution, clips/pillow)
-        z_floor = max(1e-3 * np.median(z[z > 0]), 1e-6) if (z > 0).any() else 1.0
-        zpos = np.maximum(np.where(z > 0, z, 1.0), z_floor)
-        s = obs.weight[use] * robust / zpos**2
-        logger.debug("positioning iter %d: median error %.3f px, %.1f%% inliers (sigma %.1f px)",
-                     it, float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any()
-                     else np.inf, 100 * np.mean(robust > 0.5), sigma)
+            L = np.linalg.cholesky(V)  # V = L L^T
+            Linv = np.linalg.inv(L)
+            Vinv = np.swapaxes(Linv, 1, 2) @ Linv
+            S = np.zeros((3 * F, 3 * F))
+            for k, fk in enumerate(frames_free):
+                S[3 * k:3 * k + 3, 3 * k:3 * k + 3] = U[fk]
+            B = W @ np.swapaxes(Linv[jj], 1, 2)  # W_o L_j^-T, [M, 3, 3]
+            order = np.argsort(jj, kind="stable")
+            starts = np.searchsorted(jj[order], np.arange(0, n_pts, opts.block_tracks))
+            bounds = list(starts) + [M]
+            for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True):
+                sel = order[b0:b1]
+                sel = sel[free[sel]]
+                if sel.size == 0:
+                    continue
+                j0 = jj[order[b0]]
+                width = int(jj[sel].max() - j0 + 1)
+                Bd = np.zeros((3 * F, 3 * width))
+                rows = (3 * oc[sel])[:, None, None] + np.arange(3)[None, :, None]
+                cols = (3 * (jj[sel] - j0))[:, None, None] + np.arange(3)[None, None, :]
+                Bd[rows, cols] = B[sel]
+                S -= Bd @ Bd.T
+            S = 0.5 * (S + S.T)
+            if F == 0:
+                break
+            # min t^T S t subject to sum |c_i - c_root|^2 = sum |t_i|^2 = 1: smallest eigenvector
+            evals, evecs = np.linalg.eigh(S)
+            t = np.zeros((T, 3))
+            t[frames_free] = evecs[:, 0].reshape(F, 3)
+            WtT = _segment_sum(np.einsum("mij,mi->mj", W[free], t[fr[free]]), jj[free], n_pts)
+            X = -np.einsum("nij,nj->ni", Vinv, WtT)
+            z = np.einsum("mi,mi->m", Ro[:, 2], X[jj]) + t[fr, 2]
+            if np.sum(np.sign(z)) < 0:  # the eigenvector's sign: points in front of the cameras
+                t, X, z = -t, -X, -z
+            # report in a scale with mean absolute depth one
+            scale = float(np.mean(np.abs(z)))
+            if not (np.isfinite(scale) and scale > 1e-300):
+                # every point on its cameras: the system's trivial solution; keep the previous
+                # iterate (the caller checks it, see sfm.pipeline._check_positioning)
+                logger.debug("positioning iter %d: all depths zero, stopping", it)
+                t, X = t_prev, X_prev
+                break
+            t, X, z = t / scale, X / scale, z / scale
+            t_prev, X_prev = t, X
+            x_cam = np.einsum("mij,mj->mi", Ro, X[jj]) + t[fr]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = f_px * np.linalg.norm(x_cam[:, :2] / x_cam[:, 2:3] - m, axis=1)
+            err = np.where(z > 0, err, np.inf)
+            score = truncated_mean_sq(err, opts.selection_truncation_px, obs.weight[use])
+            if score < best_score:
+                best_score, best = score, (t, X, z, err)
+            sigma = opts.robust_scales_px[min(it, len(opts.robust_scales_px) - 1)]
+            robust = np.where(z > 0, 1.0 / (1.0 + (err / sigma) ** 2), 0.0)
+            z_floor = 1e-3 * np.median(z[z > 0]) if (z > 0).any() else 1.0
+            zpos = np.maximum(np.where(z > 0, z, 1.0), z_floor)
+            s = obs.weight[use] * robust / zpos**2
+            median = (float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any()
+                      else np.inf)
+            logger.debug("positioning iter %d: median error %.3f px, %.1f%% inliers "
+                         "(sigma %.1f px)", it, median, 100 * np.mean(robust > 0.5), sigma)
 
     if best is not None:
         if best[0] is not t_prev:
