@@ -73,6 +73,17 @@ class StaticCameraTest:
                 "tracks_dynamic": int(self.dynamic.sum()) if self.still else None}
 
 
+def _centre_and_excursion(tracks: np.ndarray, vis: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Median visible position [N, 2] and largest distance from it [N] (NaN: never seen)."""
+    masked = np.where(vis[..., None], tracks, np.nan)
+    with warnings.catch_warnings():  # all-NaN rows: tracks never visible
+        warnings.simplefilter("ignore", RuntimeWarning)
+        centre = np.nanmedian(masked, axis=1)
+        dist = np.linalg.norm(masked - centre[:, None, :], axis=-1)
+        return centre, np.nanmax(dist, axis=1)
+
+
 def track_excursion_px(tracks: np.ndarray, visible: np.ndarray) -> np.ndarray:
     """Largest distance of each track's visible positions from its median position.
 
@@ -83,39 +94,30 @@ def track_excursion_px(tracks: np.ndarray, visible: np.ndarray) -> np.ndarray:
     """
     tracks = np.asarray(tracks, np.float64)
     vis = np.asarray(visible, bool) & np.isfinite(tracks).all(axis=-1)
-    masked = np.where(vis[..., None], tracks, np.nan)
-    with warnings.catch_warnings():  # all-NaN rows: tracks never visible
-        warnings.simplefilter("ignore", RuntimeWarning)
-        centre = np.nanmedian(masked, axis=1)  # [N, 2]
-        dist = np.linalg.norm(masked - centre[:, None, :], axis=-1)
-        return np.nanmax(dist, axis=1)
+    return _centre_and_excursion(tracks, vis)[1]
 
 
 def detect_static_camera(tracks: np.ndarray, visible: np.ndarray, image_size: tuple[int, int],
-                       options: StaticCameraOptions = StaticCameraOptions()
-                       ) -> StaticCameraTest:
+                         options: StaticCameraOptions = StaticCameraOptions()
+                         ) -> StaticCameraTest:
     """Judge whether the camera is still from the tracks [N, T, 2] px, visible [N, T];
     image_size (width, height)."""
     tracks = np.asarray(tracks, np.float64)
     vis = np.asarray(visible, bool) & np.isfinite(tracks).all(axis=-1)
-    N, T = vis.shape
-    excursion = track_excursion_px(tracks, vis)
+    T = vis.shape[1]
+    centre, excursion = _centre_and_excursion(tracks, vis)
     long_enough = vis.sum(axis=1) >= max(options.min_frames, options.min_frame_fraction * T)
     stationary = long_enough & (excursion <= options.max_excursion_px)
     counted = int(long_enough.sum())
     fraction = float(stationary.sum() / counted) if counted else 0.0
     extent = (0.0, 0.0)
     if stationary.any():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            centre = np.nanmedian(np.where(vis[stationary, :, None], tracks[stationary],
-                                           np.nan), axis=1)
         W, H = image_size
-        extent = (float(np.ptp(centre[:, 0]) / W), float(np.ptp(centre[:, 1]) / H))
+        extent = (float(np.ptp(centre[stationary, 0]) / W),
+                  float(np.ptp(centre[stationary, 1]) / H))
     still = bool(counted and stationary.sum() >= options.min_tracks
                  and fraction >= options.min_fraction
                  and min(extent) >= options.min_extent)
     dynamic = np.nan_to_num(excursion, nan=0.0) > options.dynamic_excursion_px
     return StaticCameraTest(still=still, dynamic=dynamic, fraction=fraction, extent=extent,
                             counted=counted)
-
