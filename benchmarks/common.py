@@ -12,6 +12,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "IMAGE_SUFFIXES",
     "FRAMES_SUBDIRS",
@@ -19,10 +21,12 @@ __all__ = [
     "Column",
     "clip_fps",
     "find_frames_dir",
+    "foreground_mask",
     "format_table",
     "jsonable",
     "list_frames",
     "run_info",
+    "still_camera_regions",
     "write_json",
 ]
 
@@ -123,3 +127,23 @@ def write_json(path: str | Path, payload: Any, default: Callable[[Any], Any] | N
     path.write_text(
         json.dumps(jsonable(payload), indent=2, allow_nan=False, default=default) + "\n"
     )
+
+
+def foreground_mask(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """[H, W] bool: the pixels of frame [H, W, 3] that differ from a still camera's
+    background [H, W, 3] by more than 30 in some channel, opened (3x3) and closed (9x9)."""
+    import cv2
+
+    diff = (np.abs(frame.astype(np.float32) - background).max(-1) > 30).astype(np.uint8)
+    diff = cv2.morphologyEx(diff, cv2.MORPH_OPEN, np.ones((3, 3)))
+    return cv2.morphologyEx(diff, cv2.MORPH_CLOSE, np.ones((9, 9))) > 0
+
+
+def still_camera_regions(foreground: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(moving, near) [H, W] bool from a foreground mask: moving = the foreground eroded by
+    5x5 (sure movers), near = dilated by 21x21 (background is what lies outside it)."""
+    import cv2
+
+    fg = foreground.astype(np.uint8)
+    return (cv2.erode(fg, np.ones((5, 5), np.uint8)) > 0,
+            cv2.dilate(fg, np.ones((21, 21), np.uint8)) > 0)

@@ -23,6 +23,7 @@ the dynamic precision against the DAVIS masks and a preview picture (docs/images
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import math
 import os
@@ -39,7 +40,15 @@ import numpy as np
 if __package__ in (None, ""):  # run as a script: make the project root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import Column, format_table, list_frames, run_info, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    Column,
+    foreground_mask,
+    format_table,
+    list_frames,
+    run_info,
+    still_camera_regions,
+    write_json,
+)
 from metrics.pose import MIN_REGISTERED_FRACTION, pose_metrics, trajectory_extent  # noqa: E402
 from sfm.tum import read_tum  # noqa: E402
 
@@ -371,6 +380,25 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
     return row
 
 
+@functools.lru_cache(maxsize=4)
+def _median_background(video: Path, width: int, height: int) -> np.ndarray:
+    """[height, width, 3] float32 median of every 5th frame of video (BGR), once per clip
+    and size (every variant's row of a clip needs it)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    sample, i = [], 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        if i % 5 == 0:
+            sample.append(cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA))
+        i += 1
+    cap.release()
+    return np.median(np.stack(sample), axis=0).astype(np.float32)
+
+
 def still_camera_rates(result, clip: ClipInput) -> dict[str, Any]:
     """Static-camera labels as benchmarks/motion_seg.py makes them: the foreground of the
     first frame against the video's median background (every 5th frame); tracks starting
@@ -379,25 +407,10 @@ def still_camera_rates(result, clip: ClipInput) -> dict[str, Any]:
     called static, and both counts."""
     import cv2
 
-    cap = cv2.VideoCapture(str(clip.video))
-    sample, i = [], 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        if i % 5 == 0:
-            sample.append(frame)
-        i += 1
-    cap.release()
     first = cv2.imread(str(clip.frames_dir / list_frames(clip.frames_dir)[0]))
     h, w = first.shape[:2]
-    background = np.median(np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA)
-                                     for f in sample]), axis=0).astype(np.float32)
-    fg = (np.abs(first.astype(np.float32) - background).max(-1) > 30).astype(np.uint8)
-    fg = cv2.morphologyEx(cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3))),
-                          cv2.MORPH_CLOSE, np.ones((9, 9)))
-    inner = cv2.erode(fg, np.ones((5, 5), np.uint8)) > 0
-    outer = cv2.dilate(fg, np.ones((21, 21), np.uint8)) > 0
+    inner, outer = still_camera_regions(
+        foreground_mask(first, _median_background(clip.video, w, h)))
     W, H = result.image_size
     start = result.query_frame == 0
     xy = np.round(result.tracks[start, 0] * [w / W, h / H]).astype(int)

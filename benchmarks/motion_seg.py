@@ -42,7 +42,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.common import format_table, run_info, write_json
+from benchmarks.common import (
+    foreground_mask,
+    format_table,
+    run_info,
+    still_camera_regions,
+    write_json,
+)
 from metrics import binary_scores
 
 log = logging.getLogger(__name__)
@@ -278,19 +284,11 @@ def _static_camera(pred: Predictors, epi_threshold: float, count: int = 40, step
             continue
         overview = _read_video(root / name, 0, 10 ** 6, 5, scale)  # every 5th frame
         background = np.median(overview, axis=0).astype(np.float32)
-
-        def fg_mask(frame, background=background):
-            diff = np.abs(frame.astype(np.float32) - background).max(-1) > 30
-            diff = cv2.morphologyEx(diff.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
-            return cv2.morphologyEx(diff, cv2.MORPH_CLOSE, np.ones((9, 9))) > 0
-
-        areas = [fg_mask(f).mean() for f in overview]
+        areas = [foreground_mask(f, background).mean() for f in overview]
         start = int(np.argmax(areas)) * 5  # the busiest moment of the video
         start = max(0, min(start, len(overview) * 5 - count * step - 1))
         frames = _read_video(root / name, start, count, step, scale)
-        fg = fg_mask(frames[0])
-        inner = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        outer = cv2.dilate(fg.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+        inner, outer = still_camera_regions(foreground_mask(frames[0], background))
         queries = _grid_queries(inner, (20, 15), 64, np.random.default_rng(0))
         out, _ = _real_clip_predictions(pred, f"static_{Path(name).stem}_{start}", frames,
                                         queries, epi_threshold)
