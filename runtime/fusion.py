@@ -176,7 +176,8 @@ def depth_edges(depth: np.ndarray, rel_threshold: float) -> np.ndarray:
 def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray,
                 K: np.ndarray, world_from_cam: np.ndarray,
                 options: FusionOptions = FusionOptions(),
-                progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
+                progress: Progress | None = None, median: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """TSDF fusion of the static depth: points [M, 3] and colours [M, 3] in [0, 1].
 
     frames [T, H, W, 3] uint8 RGB, depths [T, H, W] aligned z-depth (NaN or 0 = none),
@@ -184,10 +185,11 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
     Pixels at depth discontinuities (`depth_edges`, options.edge_rel) are left out.
     Every options.chunk_frames frames the volume's points are extracted (voxel-downsampled)
     and a fresh volume starts, so memory does not grow with the clip's length.
-    progress(1) is called after each frame.
+    progress(1) is called after each frame. median: `median_depth(depths)` when the caller
+    has it already (it sizes the voxels).
     """
     t, h, w = depths.shape
-    median = median_depth(depths)
+    median = median_depth(depths) if median is None else median
     if not np.isfinite(median):
         return np.zeros((0, 3)), np.zeros((0, 3))
     voxel = options.voxel_frac * median

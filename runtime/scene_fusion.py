@@ -155,9 +155,9 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     options = options or FusionOptions()
     # NaN depth is skipped per frame inside: no whole-clip masks or copies here (1,000
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
-    static_pts, static_col = fuse_static(frames, aligned_depths, ~dyn_masks, K,
-                                         world_from_cam, options, progress)
     median = median_depth(aligned_depths)
+    static_pts, static_col = fuse_static(frames, aligned_depths, ~dyn_masks, K,
+                                         world_from_cam, options, progress, median=median)
     if len(static_pts) and np.isfinite(median):
         static_pts, static_col = clean_cloud(static_pts, static_col,
                                              options.voxel_frac * median, options)
