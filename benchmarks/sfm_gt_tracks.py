@@ -179,9 +179,12 @@ def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
     return ate if np.isfinite(ate) else _umeyama_ate(clip.world_from_cam, est, everyone)
 
 
-def run_accuracy(clips: list, seed: int) -> list[dict]:
+def run_accuracy(clips: list, seed: int, only: list[int] | None = None) -> list[dict]:
+    """One row per clip (only: the clip indices to run; each keeps its own corruption seed)."""
     rows = []
     for k, clip in enumerate(clips):
+        if only is not None and k not in only:
+            continue
         xy, labels, outlier = corrupt_tracks(
             clip.tracks, clip.visible, clip.dynamic, clip.image_size, seed=seed + k
         )
@@ -479,6 +482,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clips", type=int, default=8)
     p.add_argument("--tracks", type=int, default=1024, help="tracks per evaluation clip")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", type=int, nargs="+", default=None, metavar="INDEX",
+                   help="accuracy on these clip indices only (0-based; same seeds as a full run)")
     p.add_argument("--json", default="out/sfm_gt_tracks.json")
     p.add_argument(
         "--parts",
@@ -516,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
 
     clips = eval_clips(args.clips, args.tracks) if {"accuracy", "compare"} & set(args.parts) else []
     if "accuracy" in args.parts:
-        result["accuracy"] = run_accuracy(clips, args.seed)
+        result["accuracy"] = run_accuracy(clips, args.seed, args.only)
         save()
     if "compare" in args.parts:
         problem = capture_ba_problem(clips[0], args.seed)
