@@ -7,6 +7,9 @@
 - Generated evaluation clips (eval seeds, never trained on; read from the clip cache
   ``cache/eval_256x192`` when present, else generated): TAP-Vid delta_avg, OA, AJ ("first"
   query mode: frames after each query) for both trackers, track-level dynamic F1 for ours.
+  "ours" is the network with its LK refinement at the input resolution
+  (`runtime.lk_refine`, chosen on training clips); "ours_network" the network's own
+  positions (the ablation; same visibility and dynamic outputs).
 - Real data: BADJA joints on DAVIS camel / dog (evaluated at the annotated frames) and the
   four mgtv corners (1920x1080, resized for the model, scored in input pixels): delta_avg
   for both trackers (and the median error in input pixels).
@@ -39,6 +42,7 @@ if __package__ in (None, ""):  # run as a script: make the project root importab
 
 from benchmarks.common import Column, format_table, run_info, write_json  # noqa: E402
 from metrics.tracking import tapvid_metrics  # noqa: E402
+from runtime.lk_refine import RefineOptions  # noqa: E402
 
 __all__ = ["LKOptions", "lk_track", "eval_synthetic", "eval_badja", "eval_mgtv", "speed", "main"]
 
@@ -48,6 +52,9 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
 EVAL_CACHE = ROOT / "cache" / "eval_256x192"
 MODEL_SIZE = (256, 192)  # (W, H) model input for the generated clips (their native size)
+# "ours" is the network with its LK refinement at the input resolution (runtime.lk_refine);
+# "ours_network" the network's own positions (same visibility and dynamic outputs)
+REFINE = RefineOptions()
 REAL_MODEL_SIZE = (320, 180)  # (W, H) model input for the 16:9 real videos
 
 
@@ -181,8 +188,9 @@ def eval_synthetic(backend, num_clips: int, num_tracks: int, lk: LKOptions | Non
     import synth
     from models.evaluate import dynamic_auc, dynamic_f1
     from models.windows import track_video
+    from runtime.lk_refine import refine_tracks
 
-    rows = {"ours": [], "lk": []}
+    rows = {"ours": [], "ours_network": [], "lk": []}
     for seed in tqdm(synth.eval_seeds(num_clips), desc="eval clips"):
         clip = _eval_clip(seed)
         tracks, visible, dynamic, qf, queries = _subset(clip, num_tracks, seed)
@@ -192,10 +200,14 @@ def eval_synthetic(backend, num_clips: int, num_tracks: int, lk: LKOptions | Non
             rows["lk"].append(_scores(tracks, visible, lk_t, lk_v, qf, (W, H)))
         if backend is not None:
             res = track_video(clip["frames"], queries, backend, backward=False, init=init)
-            row = _scores(tracks, visible, res.tracks, res.visible, qf, (W, H))
-            row["dyn_f1"] = dynamic_f1(res.dynamic > 0.5, dynamic) if dynamic.any() else np.nan
-            row["dyn_auc"] = dynamic_auc(res.dynamic, dynamic)
-            rows["ours"].append(row)
+            refined = refine_tracks(clip["frames"], res.tracks, res.visible, qf,
+                                    backend.input_size, REFINE)
+            for name, xy in (("ours", refined), ("ours_network", res.tracks)):
+                row = _scores(tracks, visible, xy, res.visible, qf, (W, H))
+                row["dyn_f1"] = (dynamic_f1(res.dynamic > 0.5, dynamic) if dynamic.any()
+                                 else np.nan)
+                row["dyn_auc"] = dynamic_auc(res.dynamic, dynamic)
+                rows[name].append(row)
     return {k: _mean(v) for k, v in rows.items() if v}
 
 
@@ -237,10 +249,15 @@ def _predictors(backend, lk: LKOptions) -> dict:
     if backend is not None:
 
         def ours(f, q):
+            res = track_video(f, q, backend, backward=True, refine=REFINE)
+            return res.tracks, res.visible
+
+        def ours_network(f, q):
             res = track_video(f, q, backend, backward=True)
             return res.tracks, res.visible
 
         out["ours"] = ours
+        out["ours_network"] = ours_network
     return out
 
 
@@ -303,7 +320,7 @@ def speed(backend, lk: LKOptions, threads: int, repeats: int = 1) -> dict:
         best = np.inf
         for _ in range(repeats):
             t0 = time.perf_counter()
-            track_video(clip.frames, queries, backend, backward=False)
+            track_video(clip.frames, queries, backend, backward=False, refine=REFINE)
             best = min(best, time.perf_counter() - t0)
         backend.input_size = size
         out["ours"] = dict(us_per_frame_track=best / (T * N) * 1e6, total_s=best)

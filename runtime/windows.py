@@ -25,6 +25,8 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from .lk_refine import RefineOptions, refine_tracks
+
 __all__ = ["INIT_MODES", "lk_seed", "to_gray", "window_starts", "merge_window",
            "TrackerBackend", "TrackResult", "track_video", "image_to_model", "model_to_image"]
 
@@ -182,7 +184,7 @@ def _forward_pass(backend: TrackerBackend, fmaps: np.ndarray, query_t: np.ndarra
 
 def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend, *,
                 backward: bool = True, visibility_threshold: float = 0.5,
-                init: str | None = None) -> TrackResult:
+                init: str | None = None, refine: RefineOptions | None = None) -> TrackResult:
     """Track query points through a video.
 
     frames: [T, H, W, 3] uint8 RGB; queries: [N, 3] float (t, x, y), t the query frame and
@@ -191,7 +193,8 @@ def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend
     on the reversed video, only for queries with t > 0); otherwise frames before the query
     hold the query position and are marked not visible. init: how a window's new frames
     start, "copy" (the last estimate) or "lk" (LK flow from it); None: backend.window_init,
-    the mode the model was trained with.
+    the mode the model was trained with. refine: sharpen the positions by LK at the input
+    resolution (`runtime.lk_refine`); None: the network's positions.
     Returns a `TrackResult` in input-image pixels.
     """
     if frames.ndim != 4 or frames.shape[-1] != 3:
@@ -232,6 +235,8 @@ def track_video(frames: np.ndarray, queries: np.ndarray, backend: TrackerBackend
     idx = np.arange(query_t.size)
     visible[idx, query_t] = True
     tracks[idx, query_t] = queries[:, 1:3]
+    if refine is not None:
+        tracks = refine_tracks(frames, tracks, visible, query_t, size, refine)
     dynamic = (1 / (1 + np.exp(-dyn_logit))).astype(np.float32)
     return TrackResult(tracks=tracks.astype(np.float32), visible=visible,
                        visibility=visibility, dynamic=dynamic)

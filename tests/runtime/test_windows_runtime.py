@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from runtime.lk_refine import RefineOptions
 from runtime.windows import (
     image_to_model,
     lk_seed,
@@ -129,3 +130,40 @@ def test_lk_seed_follows_a_shift():
     np.testing.assert_allclose(coords[:, 1, 0], [60, 60, 60, 62], atol=0.1)  # starts at t=2
     np.testing.assert_allclose(coords[:, :, 1], [[30, 50]] * 4, atol=0.1)
     assert len(to_gray(np.zeros((2, 3, 8, 8), np.float32))) == 2
+
+
+class BiasedOracle(OracleBackend):
+    """The oracle's motion plus a constant 1.2 model px error on every frame but the query's;
+    its features hold the frame's index in the batch, so any frames work."""
+
+    def encode(self, frames):
+        T = frames.shape[0]
+        return np.arange(T, dtype=np.float32)[:, None, None, None] * np.ones((T, 1, 2, 2),
+                                                                               np.float32)
+
+    def step(self, fmaps, query_feat, query_xy, query_t, coords, vis, dyn):
+        out, v, d = super().step(fmaps, query_feat, query_xy, query_t, coords, vis, dyn)
+        moved = fmaps[:, 0, 0, 0][:, None] != query_feat[None, :, 0]  # [S, N]
+        return out + 1.2 * moved[..., None], v, d
+
+
+def test_track_video_refine_sharpens_the_network_with_lk():
+    rng = np.random.default_rng(4)
+    big = cv2.resize(rng.uniform(0, 255, (40, 50)).astype(np.float32), (200, 160),
+                     interpolation=cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+    step = VELOCITY * 2  # image px per frame (image 96x64 = 2x the model's 48x32)
+    frames = []
+    for t in range(8):
+        M = np.float32([[1, 0, step[0] * t], [0, 1, step[1] * t]])
+        g = cv2.warpAffine(big, M, (200, 160), flags=cv2.INTER_CUBIC)[40:104, 40:136]
+        frames.append(np.repeat(g[..., None], 3, axis=2))
+    frames = np.stack(frames)
+    q = np.array([[0, 25.0, 25.0], [0, 45.0, 40.0], [0, 55.0, 30.0]], np.float32)
+    truth = q[:, None, 1:] + step * np.arange(8)[None, :, None]
+    coarse = track_video(frames, q, BiasedOracle(), backward=False)
+    sharp = track_video(frames, q, BiasedOracle(), backward=False, refine=RefineOptions())
+    err_coarse = np.linalg.norm(coarse.tracks[:, 1:] - truth[:, 1:], axis=-1)
+    err_sharp = np.linalg.norm(sharp.tracks[:, 1:] - truth[:, 1:], axis=-1)
+    assert err_coarse.min() > 3.0  # 1.2 model px each way = 3.4 image px
+    assert err_sharp.max() < 0.2
+    np.testing.assert_array_equal(sharp.visible, coarse.visible)
