@@ -83,6 +83,8 @@ _DATAP = dict(tracker="datap", segmentation="learned")
 OUR_VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "datap": dict(_DATAP, depth="builtin", consistent_depth=True),
+    # the network's own positions, without the LK refinement at the input resolution
+    "datap_no_refine": dict(_DATAP, depth="builtin", consistent_depth=True, refine=None),
     "baseline": dict(tracker="lk", segmentation="epipolar", depth="none"),
     "no_depth": dict(_DATAP, depth="none"),
     "depth": dict(_DATAP, depth="builtin", consistent_depth=False),

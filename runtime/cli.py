@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="classical pyramidal LK (default: on our benchmarks its tracks "
                              "give better poses than the current DATAP checkpoint) or the "
                              "DATAP network")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="with --tracker datap: keep the network's positions (by default "
+                             "LK at the frames' resolution sharpens them)")
     parser.add_argument("--tracks", type=int, default=768, help="tracks alive at a time")
     parser.add_argument("--no-still-test", action="store_true",
                         help="do not test whether the camera is still (by default, when the "
@@ -174,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                                                else "epipolar"),
             intrinsics=_parse_intrinsics(args.intrinsics) if args.intrinsics else None,
             resize_long_side=args.resize,
-            **({"static_camera_test": None} if args.no_still_test else {}))
+            **({"static_camera_test": None} if args.no_still_test else {}),
+            **({"refine": None} if args.no_refine else {}))
         if args.demo:
             return _run_demo(args, options)
         if args.input is None:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["RefineOptions", "refine_tracks"]
+__all__ = ["RefineOptions", "gate_px", "refine_step", "refine_tracks"]
 
 
 @dataclass(frozen=True)
@@ -46,28 +46,50 @@ class RefineOptions:
                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
 
 
+def refine_step(gray_prev: np.ndarray, gray_next: np.ndarray, refined_prev: np.ndarray,
+                net_prev: np.ndarray, net_next: np.ndarray, gate_px: float,
+                options: RefineOptions | None = None) -> np.ndarray:
+    """Positions [K, 2] on the next frame of K tracks: LK from their refined positions
+    refined_prev [K, 2] on the previous frame, started at the network's next estimate
+    net_next [K, 2] moved by the correction refined_prev - net_prev; the network's estimate
+    wherever LK fails its checks. Grey [H, W] uint8 frames; all positions in their pixels."""
+    opts = options or RefineOptions()
+    out = np.array(net_next, np.float32, copy=True)
+    if len(out) == 0:
+        return out
+    params = opts.lk_params()
+    prev = np.ascontiguousarray(refined_prev, np.float32).reshape(-1, 1, 2)
+    guess = np.ascontiguousarray(net_next + (refined_prev - net_prev),
+                                 np.float32).reshape(-1, 1, 2)
+    nxt, ok, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_next, prev, guess.copy(), **params)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray_next, gray_prev, nxt, prev.copy(), **params)
+    nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
+    fb = np.linalg.norm(back - prev.reshape(-1, 2), axis=1)
+    keep = (ok.reshape(-1) == 1) & (ok_b.reshape(-1) == 1) & (fb < opts.fb_threshold_px)
+    keep &= np.isfinite(nxt).all(axis=1)
+    keep &= np.linalg.norm(nxt - net_next, axis=1) <= gate_px
+    out[keep] = nxt[keep]
+    return out
+
+
+def gate_px(options: RefineOptions, image_size: tuple[int, int],
+            model_size: tuple[int, int]) -> float:
+    """The gate in image pixels (inf without one) for images of image_size (W, H)."""
+    if options.gate_model_px is None:
+        return float("inf")
+    return options.gate_model_px * max(image_size[0] / model_size[0],
+                                       image_size[1] / model_size[1])
+
+
 def _refine_forward(gray: list[np.ndarray], net: np.ndarray, visible: np.ndarray,
-                    start: np.ndarray, gate_px: float, opts: RefineOptions) -> np.ndarray:
+                    start: np.ndarray, gate: float, opts: RefineOptions) -> np.ndarray:
     """One time direction: tracks [T, N, 2] refined on frames after each start [N]."""
     out = net.copy()
-    params = opts.lk_params()
     for t in range(1, len(gray)):
         idx = np.flatnonzero((start < t) & visible[t] & visible[t - 1])
-        if idx.size == 0:
-            continue
-        prev = np.ascontiguousarray(out[t - 1, idx], np.float32).reshape(-1, 1, 2)
-        guess = np.ascontiguousarray(net[t, idx] + (out[t - 1, idx] - net[t - 1, idx]),
-                                     np.float32).reshape(-1, 1, 2)
-        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(gray[t - 1], gray[t], prev, guess.copy(),
-                                              **params)
-        back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray[t], gray[t - 1], nxt, prev.copy(),
-                                                 **params)
-        nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
-        fb = np.linalg.norm(back - prev.reshape(-1, 2), axis=1)
-        near = np.linalg.norm(nxt - net[t, idx], axis=1) <= gate_px
-        keep = (ok.reshape(-1) == 1) & (ok_b.reshape(-1) == 1) & (fb < opts.fb_threshold_px)
-        keep &= near & np.isfinite(nxt).all(axis=1)
-        out[t, idx[keep]] = nxt[keep]
+        if idx.size:
+            out[t, idx] = refine_step(gray[t - 1], gray[t], out[t - 1, idx], net[t - 1, idx],
+                                      net[t, idx], gate, opts)
     return out
 
 
@@ -91,8 +113,7 @@ def refine_tracks(frames: np.ndarray | list[np.ndarray], tracks: np.ndarray,
     if len(gray) != tracks.shape[1]:
         raise ValueError(f"{len(gray)} frames for tracks of {tracks.shape[1]} frames")
     H, W = gray[0].shape
-    gate = (np.inf if opts.gate_model_px is None
-            else opts.gate_model_px * max(W / model_size[0], H / model_size[1]))
+    gate = gate_px(opts, (W, H), model_size)
     net = tracks.transpose(1, 0, 2)  # [T, N, 2]
     vis = visible.T
     fwd = _refine_forward(gray, net, vis, query_frame, gate, opts)

@@ -30,6 +30,7 @@ import sfm
 
 from .fusion import FusionOptions
 from .lk_backend import LkTracker
+from .lk_refine import RefineOptions
 from .results import Result
 from .scene_fusion import FusionInputs, fuse_inputs, mask_radius_for
 from .sessions import ModelsMissingError, OnnxTracker
@@ -65,6 +66,8 @@ class PipelineOptions:
     as they are read (less memory and decoding work on big videos); results are still
     reported in input pixels. static_camera_test: before segmentation, test whether the
     camera is still (runtime.static_camera); if so, every track that moves is dynamic.
+    refine: with the network tracker, sharpen its positions by LK on the frames as read
+    (runtime.lk_refine; the network works at 256x192); None: the network's positions.
     """
 
     num_tracks: int = 768
@@ -81,6 +84,7 @@ class PipelineOptions:
     resize_long_side: int | None = None  # shrink frames when reading; results in input px
     fusion: FusionOptions = FusionOptions()
     static_camera_test: StaticCameraOptions | None = StaticCameraOptions()
+    refine: RefineOptions | None = RefineOptions()
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -239,9 +243,12 @@ class Pipeline:
 
         start = time.perf_counter()
         try:
+            # LK tracks are not refined: they are LK already
+            refine = None if isinstance(tracker, LkTracker) else opts.refine
             stream = track_stream(frames, T, tracker, on_frame=on_frame,
                                   options=StreamOptions(num_tracks=opts.num_tracks,
-                                                        resample=opts.resample))
+                                                        resample=opts.resample),
+                                  refine=refine)
         finally:
             bar.close()
         timings["track"] = time.perf_counter() - start

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .lk_refine import RefineOptions, gate_px, refine_step
 from .queries import QueryGrid, sample_queries
 from .windows import TrackerBackend, lk_seed, model_to_image, window_starts
 
@@ -63,6 +64,7 @@ class _TrackStore:
     def __init__(self, num_frames: int, feature_dim: int, capacity: int = 1024) -> None:
         self.T, self.n = num_frames, 0
         self.coords = np.zeros((num_frames, capacity, 2), np.float32)
+        self.refined = np.zeros((num_frames, capacity, 2), np.float32)  # input px, if refined
         self.vis = np.zeros((num_frames, capacity), np.float32)
         self.query_t = np.zeros(capacity, np.int64)
         self.query_xy = np.zeros((capacity, 2), np.float32)
@@ -81,7 +83,7 @@ class _TrackStore:
             grown = np.zeros((new,) + old.shape[1:], old.dtype)
             grown[:cap] = old
             setattr(self, name, grown)
-        for name in ("coords", "vis"):
+        for name in ("coords", "refined", "vis"):
             old = getattr(self, name)
             grown = np.zeros((self.T, new) + old.shape[2:], old.dtype)
             grown[:, :cap] = old
@@ -109,14 +111,16 @@ def _to_model_frame(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: TrackerBackend, *,
                  options: StreamOptions | None = None,
-                 on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None
-                 ) -> StreamTracks:
+                 on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+                 refine: RefineOptions | None = None) -> StreamTracks:
     """Track a video given as an iterable of num_frames [H, W, 3] uint8 RGB frames.
 
     backend: the tracker (ONNX sessions in the product, torch in tests and benchmarks).
     on_frame(t, frame, model_frame) is called once per frame as it is read (the input frame
     and its [h, w, 3] resize to the model's input size), e.g. to run depth or keep
-    thumbnails. Returns `StreamTracks` in input-image pixels.
+    thumbnails. refine: sharpen the positions by LK on the input frames
+    (`runtime.lk_refine`), each frame as soon as no later window can change it (two input
+    frames held at a time beyond the window's). Returns `StreamTracks` in input-image pixels.
     """
     options = options or StreamOptions()
     S, stride = int(backend.window), int(backend.window_stride)
@@ -128,9 +132,12 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
     input_size: tuple[int, int] | None = None
     fmaps: dict[int, np.ndarray] = {}  # frame -> [C, h', w'] (the current window only)
     gray: dict[int, np.ndarray] = {}
+    gray_in: dict[int, np.ndarray] = {}  # input-size grey frames, for refine
     store: _TrackStore | None = None
     read = done = 0
-    for start in window_starts(num_frames, S, stride):
+    refined_upto = 0  # frames [0, refined_upto) hold final refined positions
+    starts = window_starts(num_frames, S, stride)
+    for k, start in enumerate(starts):
         end = min(start + S, num_frames)
         new_frames = []
         while read < end:
@@ -146,6 +153,8 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
             if on_frame is not None:
                 on_frame(read, frame, small)
             gray[read] = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+            if refine is not None:
+                gray_in[read] = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
             new_frames.append(small)
             read += 1
         if new_frames:
@@ -168,38 +177,24 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
                 feat = backend.query_features(fmaps[q][None], np.zeros(len(xy), np.int64), xy)
                 store.add(q, xy, feat)
         act = np.flatnonzero(store.alive[:store.n] & (store.query_t[:store.n] < end))
-        if act.size == 0:
-            done = end
-            continue
-        q_rel = store.query_t[act] - start  # [n]; negative for tracks from earlier windows
-        coords = store.coords[start:end, act]  # [S, n, 2] copies
-        # As in training: visibility input 1 except on frames a previous window estimated.
-        vis = np.ones(coords.shape[:2], np.float32)  # [S, n]
-        if done > start:
-            vis[:done - start] = np.where(np.arange(start, done)[:, None] >= store.query_t[act],
-                                          store.vis[start:done, act], 1.0)
-            coords[done - start:] = coords[done - start - 1]  # new frames: the last estimate
-        elif start > 0:  # windows without overlap continue from the frame before
-            old = store.query_t[act] < start
-            coords[:, old] = store.coords[start - 1, act[old]]
-        if use_lk and end > done:
-            lk_seed([gray[t] for t in range(start, end)], coords, q_rel, done - start, end - start)
-        dyn = 1 / (1 + np.exp(-store.dyn_sum[act] / np.maximum(store.dyn_cnt[act], 1)))
-        c, v_logit, d_logit = backend.step(
-            np.stack([fmaps[t] for t in range(start, end)]), store.query_feat[act],
-            store.query_xy[act], q_rel, coords, vis,
-            dyn.astype(np.float32))
-        started = np.arange(end - start)[:, None] >= q_rel[None]  # [S, n]
-        store.coords[start:end, act] = np.where(started[..., None], c, coords)
-        store.vis[start:end, act] = np.where(started, 1 / (1 + np.exp(-v_logit)), 0)
-        store.dyn_sum[act] += d_logit
-        store.dyn_cnt[act] += 1
-        _retire(store, act, end, size, options)
+        if act.size:
+            _window_step(backend, store, fmaps, gray, act, start, end, done, use_lk, size,
+                         options)
         done = end
+        if refine is not None:  # frames no later window covers are final: refine them
+            final = starts[k + 1] if k + 1 < len(starts) else num_frames
+            _refine_frames(store, gray_in, refined_upto, final, input_size, size, options,
+                           refine)
+            refined_upto = max(refined_upto, final)
+            for t in [t for t in gray_in if t < refined_upto - 1]:
+                del gray_in[t]
     if store is None or input_size is None:
         raise ValueError("no frames to track")
     n = store.n
     tracks = model_to_image(store.coords[:, :n], input_size, size).transpose(1, 0, 2)
+    if refine is not None:  # (frames before a query keep its position, as without)
+        after = np.arange(num_frames)[None] >= store.query_t[:n, None]  # [N, T]
+        tracks = np.where(after[..., None], store.refined[:, :n].transpose(1, 0, 2), tracks)
     visibility = store.vis[:, :n].T.copy()  # [N, T]
     visible = visibility > options.visibility_threshold
     visible[np.arange(n), store.query_t[:n]] = True
@@ -210,6 +205,58 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
     return StreamTracks(tracks=np.ascontiguousarray(tracks, np.float32), visible=visible,
                         visibility=visibility.astype(np.float32),
                         dynamic=dynamic.astype(np.float32), query_frame=store.query_t[:n].copy())
+
+
+def _window_step(backend: TrackerBackend, store: _TrackStore, fmaps: dict, gray: dict,
+                 act: np.ndarray, start: int, end: int, done: int, use_lk: bool,
+                 size: tuple[int, int], options: StreamOptions) -> None:
+    """One window [start, end) for the active tracks act: LK seeds, the backend's step,
+    estimates and visibility written into the store, dead tracks retired."""
+    q_rel = store.query_t[act] - start  # [n]; negative for tracks from earlier windows
+    coords = store.coords[start:end, act]  # [S, n, 2] copies
+    # As in training: visibility input 1 except on frames a previous window estimated.
+    vis = np.ones(coords.shape[:2], np.float32)  # [S, n]
+    if done > start:
+        vis[:done - start] = np.where(np.arange(start, done)[:, None] >= store.query_t[act],
+                                      store.vis[start:done, act], 1.0)
+        coords[done - start:] = coords[done - start - 1]  # new frames: the last estimate
+    elif start > 0:  # windows without overlap continue from the frame before
+        old = store.query_t[act] < start
+        coords[:, old] = store.coords[start - 1, act[old]]
+    if use_lk and end > done:
+        lk_seed([gray[t] for t in range(start, end)], coords, q_rel, done - start, end - start)
+    dyn = 1 / (1 + np.exp(-store.dyn_sum[act] / np.maximum(store.dyn_cnt[act], 1)))
+    c, v_logit, d_logit = backend.step(
+        np.stack([fmaps[t] for t in range(start, end)]), store.query_feat[act],
+        store.query_xy[act], q_rel, coords, vis,
+        dyn.astype(np.float32))
+    started = np.arange(end - start)[:, None] >= q_rel[None]  # [S, n]
+    store.coords[start:end, act] = np.where(started[..., None], c, coords)
+    store.vis[start:end, act] = np.where(started, 1 / (1 + np.exp(-v_logit)), 0)
+    store.dyn_sum[act] += d_logit
+    store.dyn_cnt[act] += 1
+    _retire(store, act, end, size, options)
+
+
+def _refine_frames(store: _TrackStore, gray_in: dict[int, np.ndarray], first: int, end: int,
+                   input_size: tuple[int, int], size: tuple[int, int],
+                   options: StreamOptions, refine: RefineOptions) -> None:
+    """store.refined for frames first..end-1 (input px): the network's positions, moved by
+    `refine_step` from the previous frame where a track is visible on both."""
+    n = store.n
+    gate = gate_px(refine, input_size, size)
+    for t in range(first, end):
+        net = model_to_image(store.coords[t, :n], input_size, size)
+        store.refined[t, :n] = net
+        if t == 0:
+            continue
+        vis = store.vis[:, :n] > options.visibility_threshold
+        idx = np.flatnonzero((store.query_t[:n] < t) & vis[t] & vis[t - 1])
+        if idx.size:
+            prev_net = model_to_image(store.coords[t - 1, idx], input_size, size)
+            store.refined[t, idx] = refine_step(gray_in[t - 1], gray_in[t],
+                                                store.refined[t - 1, idx], prev_net,
+                                                net[idx], gate, refine)
 
 
 def _retire(store: _TrackStore, act: np.ndarray, end: int, size: tuple[int, int],

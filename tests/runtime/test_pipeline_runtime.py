@@ -1,5 +1,6 @@
 """runtime.Pipeline end to end with the classical tracker (no model files needed), and its
-input checks. The shipped-model path is covered by test_torch_free_install.py."""
+input checks; the shipped network tracker's LK refinement on and off. The whole
+shipped-model path is covered by test_torch_free_install.py."""
 
 import json
 
@@ -118,3 +119,19 @@ def test_a_still_camera_with_a_dominant_mover_is_reported_still():
     assert far.sum() > 5 and result.is_dynamic[q][far].mean() < 0.1
     off = _lk_pipeline(static_camera_test=None).run(frames, fps=24, progress=False)
     assert off.info["segmentation"] == "epipolar" and "static_camera_test" not in off.info
+
+
+def test_network_tracks_are_refined_by_lk_unless_turned_off(easy_clip):
+    # the shipped ONNX tracker works at 256x192; the frames are 320x240
+    kw = dict(tracker="datap", segmentation="tracker", num_tracks=100, fuse=False, threads=1)
+    frames = easy_clip.frames[:16]
+    sharp = Pipeline(PipelineOptions(**kw), depth=NoDepth()).run(frames, fps=24,
+                                                                 progress=False)
+    raw = Pipeline(PipelineOptions(refine=None, **kw), depth=NoDepth()).run(frames, fps=24,
+                                                                            progress=False)
+    np.testing.assert_array_equal(sharp.query_frame, raw.query_frame)
+    both = sharp.visible & raw.visible
+    both[np.arange(len(both)), raw.query_frame] = False
+    assert both.sum() > 500
+    moved = np.linalg.norm(sharp.tracks - raw.tracks, axis=-1)[both]
+    assert 0.05 < np.median(moved) < 2.0  # sub-pixel corrections, not different tracks

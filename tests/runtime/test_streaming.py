@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import synth
+from runtime.lk_refine import RefineOptions, refine_tracks
 from runtime.streaming import StreamOptions, track_stream
 from runtime.windows import lk_seed
 
@@ -95,3 +96,21 @@ def test_live_tracks_bounded_and_source_errors(sideways_clip):
     mixed = [clip.frames[0]] * 5 + [clip.frames[0][:50]] * 5
     with pytest.raises(ValueError, match="the first was"):
         track_stream(iter(mixed), 10, LkOnlyBackend())
+
+
+def test_refine_in_the_stream_matches_refining_afterwards():
+    clip = synth.generate_clip(synth.eval_seeds(1)[0], num_frames=20, image_size=(256, 192),
+                               num_tracks=16, difficulty="static", trajectory="sideways")
+    opts = StreamOptions(num_tracks=64)
+    net = track_stream(iter(clip.frames), clip.num_frames, LkOnlyBackend(), options=opts)
+    sharp = track_stream(iter(clip.frames), clip.num_frames, LkOnlyBackend(), options=opts,
+                         refine=RefineOptions())
+    np.testing.assert_array_equal(sharp.query_frame, net.query_frame)
+    after = refine_tracks(clip.frames, net.tracks, net.visible, net.query_frame, (128, 96))
+    both = net.visible & sharp.visible
+    close = np.linalg.norm(sharp.tracks - after, axis=-1)[both] < 1e-3
+    assert close.mean() > 0.95  # (the stream does not yet know which points leave the image)
+    moved = np.linalg.norm(sharp.tracks - net.tracks, axis=-1)[both]
+    assert np.median(moved) > 0.02  # full-resolution LK did change the half-resolution tracks
+    before = np.arange(clip.num_frames)[None] < sharp.query_frame[:, None]
+    np.testing.assert_allclose(sharp.tracks[before], net.tracks[before])
