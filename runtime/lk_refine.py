@@ -47,28 +47,29 @@ class RefineOptions:
 
 
 def refine_step(gray_prev: np.ndarray, gray_next: np.ndarray, refined_prev: np.ndarray,
-                net_prev: np.ndarray, net_next: np.ndarray, gate_px: float,
+                net_prev: np.ndarray, net_next: np.ndarray, follow: np.ndarray, gate: float,
                 options: RefineOptions | None = None) -> np.ndarray:
-    """Positions [K, 2] on the next frame of K tracks: LK from their refined positions
-    refined_prev [K, 2] on the previous frame, started at the network's next estimate
-    net_next [K, 2] moved by the correction refined_prev - net_prev; the network's estimate
-    wherever LK fails its checks. Grey [H, W] uint8 frames; all positions in their pixels."""
+    """Positions [N, 2] on the next frame: the network's net_next [N, 2], except for the
+    tracks with follow [N] set (visible on both frames), which LK moves from their refined
+    positions refined_prev [N, 2], started at net_next shifted by refined_prev - net_prev,
+    wherever LK passes its checks. Grey [H, W] uint8 frames; positions in their pixels."""
     opts = options or RefineOptions()
     out = np.array(net_next, np.float32, copy=True)
-    if len(out) == 0:
+    idx = np.flatnonzero(follow)
+    if idx.size == 0:
         return out
-    params = opts.lk_params()
-    prev = np.ascontiguousarray(refined_prev, np.float32).reshape(-1, 1, 2)
-    guess = np.ascontiguousarray(net_next + (refined_prev - net_prev),
+    prev = np.ascontiguousarray(refined_prev[idx], np.float32).reshape(-1, 1, 2)
+    guess = np.ascontiguousarray(net_next[idx] + (refined_prev[idx] - net_prev[idx]),
                                  np.float32).reshape(-1, 1, 2)
+    params = opts.lk_params()
     nxt, ok, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_next, prev, guess.copy(), **params)
     back, ok_b, _ = cv2.calcOpticalFlowPyrLK(gray_next, gray_prev, nxt, prev.copy(), **params)
     nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
     fb = np.linalg.norm(back - prev.reshape(-1, 2), axis=1)
     keep = (ok.reshape(-1) == 1) & (ok_b.reshape(-1) == 1) & (fb < opts.fb_threshold_px)
     keep &= np.isfinite(nxt).all(axis=1)
-    keep &= np.linalg.norm(nxt - net_next, axis=1) <= gate_px
-    out[keep] = nxt[keep]
+    keep &= np.linalg.norm(nxt - net_next[idx], axis=1) <= gate
+    out[idx[keep]] = nxt[keep]
     return out
 
 
@@ -86,10 +87,8 @@ def _refine_forward(gray: list[np.ndarray], net: np.ndarray, visible: np.ndarray
     """One time direction: tracks [T, N, 2] refined on frames after each start [N]."""
     out = net.copy()
     for t in range(1, len(gray)):
-        idx = np.flatnonzero((start < t) & visible[t] & visible[t - 1])
-        if idx.size:
-            out[t, idx] = refine_step(gray[t - 1], gray[t], out[t - 1, idx], net[t - 1, idx],
-                                      net[t, idx], gate, opts)
+        out[t] = refine_step(gray[t - 1], gray[t], out[t - 1], net[t - 1], net[t],
+                             (start < t) & visible[t] & visible[t - 1], gate, opts)
     return out
 
 

@@ -245,18 +245,19 @@ def _refine_frames(store: _TrackStore, gray_in: dict[int, np.ndarray], first: in
     `refine_step` from the previous frame where a track is visible on both."""
     n = store.n
     gate = gate_px(refine, input_size, size)
+    thr = options.visibility_threshold
+    prev_net = model_to_image(store.coords[first - 1, :n], input_size, size) if first else None
     for t in range(first, end):
         net = model_to_image(store.coords[t, :n], input_size, size)
-        store.refined[t, :n] = net
         if t == 0:
-            continue
-        vis = store.vis[:, :n] > options.visibility_threshold
-        idx = np.flatnonzero((store.query_t[:n] < t) & vis[t] & vis[t - 1])
-        if idx.size:
-            prev_net = model_to_image(store.coords[t - 1, idx], input_size, size)
-            store.refined[t, idx] = refine_step(gray_in[t - 1], gray_in[t],
-                                                store.refined[t - 1, idx], prev_net,
-                                                net[idx], gate, refine)
+            store.refined[t, :n] = net
+        else:
+            follow = ((store.query_t[:n] < t) & (store.vis[t, :n] > thr)
+                      & (store.vis[t - 1, :n] > thr))
+            store.refined[t, :n] = refine_step(gray_in[t - 1], gray_in[t],
+                                               store.refined[t - 1, :n], prev_net, net, follow,
+                                               gate, refine)
+        prev_net = net
 
 
 def _retire(store: _TrackStore, act: np.ndarray, end: int, size: tuple[int, int],
