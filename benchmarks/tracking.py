@@ -244,16 +244,26 @@ def _real_scores(frames, points, vis, frame_ids, predict) -> dict[str, float]:
 
 def _predictors(backend, lk: LKOptions) -> dict:
     from models.windows import track_video
+    from runtime.lk_refine import refine_tracks
 
     out = {"lk": lambda f, q: lk_track(f, q, lk)}
     if backend is not None:
+        last: dict = {}  # the network runs once per clip for both of our rows
+
+        def network(f, q):
+            key = (id(f), q.tobytes())
+            if last.get("key") != key:
+                last.update(key=key, res=track_video(f, q, backend, backward=True))
+            return last["res"]
 
         def ours(f, q):
-            res = track_video(f, q, backend, backward=True, refine=REFINE)
-            return res.tracks, res.visible
+            res = network(f, q)
+            refined = refine_tracks(f, res.tracks, res.visible, np.round(q[:, 0]).astype(int),
+                                    backend.input_size, REFINE)
+            return refined, res.visible
 
         def ours_network(f, q):
-            res = track_video(f, q, backend, backward=True)
+            res = network(f, q)
             return res.tracks, res.visible
 
         out["ours"] = ours
