@@ -53,6 +53,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
+from dataclasses import asdict  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -69,6 +70,7 @@ from metrics.cloud import (  # noqa: E402
     nearest_distance,
     umeyama_sim3,
 )
+from runtime.depth_correction import CorrectionOptions  # noqa: E402
 from runtime.fusion import FusionOptions, backproject, read_ply  # noqa: E402
 from runtime.scene_fusion import FusionInputs, fuse_inputs, mask_radius_for  # noqa: E402
 
@@ -372,6 +374,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mask-depth-rel", type=float, default=FusionOptions.mask_depth_rel)
     parser.add_argument("--mask-radius", type=float, default=None,
                         help="dynamic-mask radius in px (default: 2 track spacings)")
+    parser.add_argument("--correction-sigma", type=float,
+                        default=CorrectionOptions.sigma_spacings,
+                        help="sparse-to-dense depth correction: spatial sigma in track "
+                             "spacings; 0: scale and shift per frame only")
+    parser.add_argument("--correction-depth-sigma", type=float,
+                        default=CorrectionOptions.depth_sigma)
+    parser.add_argument("--correction-prior", type=float,
+                        default=CorrectionOptions.prior_points)
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fusion.json"))
     parser.add_argument("--render-synth", type=Path, default=None,
@@ -395,7 +405,12 @@ def main(argv: list[str] | None = None) -> int:
         options = FusionOptions(voxel_frac=args.voxel_frac, trunc_voxels=args.trunc_voxels,
                                 edge_rel=args.edge_rel, mask_depth_rel=args.mask_depth_rel,
                                 max_align_residual=args.max_align_residual,
-                                mask_radius_px=args.mask_radius)
+                                mask_radius_px=args.mask_radius,
+                                correction=CorrectionOptions(
+                                    sigma_spacings=args.correction_sigma,
+                                    depth_sigma=args.correction_depth_sigma,
+                                    prior_points=args.correction_prior)
+                                if args.correction_sigma > 0 else None)
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")
@@ -465,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(r, clip_cols))
     if skipped:
         print(f"\nskipped (no metric SfM): {skipped}")
-    write_json(args.out, dict(run=run_info(), options=vars(options), num_frames=NUM_FRAMES,
+    write_json(args.out, dict(run=run_info(), options=asdict(options), num_frames=NUM_FRAMES,
                               image_size=IMAGE_SIZE, num_tracks=NUM_TRACKS, summary=summary,
                               clips=rows, skipped=skipped))
     return 0

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .depth_correction import CorrectionOptions
 from .fusion import FusionOptions, write_ply
 from .scene_fusion import (
     FusionInputsMissing,
@@ -97,6 +98,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-std", type=float, default=d.outlier_std_ratio,
                    help="statistical outlier removal: std ratio")
     p.add_argument("--no-dynamic", action="store_true", help="static cloud only")
+    p.add_argument("--correction-sigma", type=float,
+                   default=d.correction.sigma_spacings if d.correction else 0.0,
+                   help="correct each aligned depth map towards its static SfM points: "
+                        "spatial sigma in track spacings (0: scale and shift only)")
     p.add_argument("--no-depth-maps", action="store_true",
                    help="do not rewrite depth/*.npy")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -118,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
                                 mask_depth_rel=args.mask_depth_rel,
                                 dynamic_stride_px=args.dynamic_stride,
                                 outlier_std_ratio=args.outlier_std,
-                                dynamic=not args.no_dynamic)
+                                dynamic=not args.no_dynamic,
+                                correction=(CorrectionOptions(
+                                    sigma_spacings=args.correction_sigma)
+                                    if args.correction_sigma != 0 else None))
         inputs = load_fusion_inputs(out_dir)
     except (FusionInputsMissing, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

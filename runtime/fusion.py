@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .depth_correction import CorrectionOptions
+
 if TYPE_CHECKING:
     import open3d as o3d
 
@@ -49,6 +51,9 @@ class FusionOptions:
     mask_depth_rel: float = 0.2  # dynamic masks follow depth edges: this relative depth
     #                              difference counts as one mask radius; 0: image only
     dynamic: bool = True  # add the per-frame points of the dynamic regions
+    correction: CorrectionOptions | None = CorrectionOptions()  # aligned depth corrected
+    #   towards the static SfM points between them (runtime/depth_correction.py); None:
+    #   one scale and shift per frame only
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
     #                         memory stays bounded on long clips (the grid grows with the
     #                         surface it has seen; the legacy volume of one 48-frame 320x240

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .dense_labels import dynamic_mask
+from .depth_correction import CorrectionOptions, correct_depth
 from .fusion import (
     FusionOptions,
     Progress,
@@ -82,7 +83,8 @@ def _sample_nearest(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
                        static_points: np.ndarray, point_ok: np.ndarray,
-                       cam_from_world: np.ndarray, max_rel_residual: float = 0.0
+                       cam_from_world: np.ndarray, max_rel_residual: float = 0.0,
+                       correction: CorrectionOptions | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Each frame's depth scaled and shifted onto the SfM depth of its static points.
 
@@ -92,6 +94,8 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
     max_rel_residual: a frame whose aligned depth misses its points' SfM depth by more
     than this (median of |aligned - z| / z) stays unaligned, as if it had too few points
     (0: every fit is kept).
+    correction: after the fit, the depth is corrected towards the inlier points' SfM depth
+    by `runtime.depth_correction.correct_depth` (None: scale and shift only).
     Returns aligned depth [T, h, w] float32 (NaN where a frame could not be aligned or the
     result is not in front of the camera) and per frame (scale, shift, points used) [T, 3].
     """
@@ -116,7 +120,11 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
         if max_rel_residual > 0 and not residual <= max_rel_residual:
             continue
         frame = scale * depths[t].astype(np.float64) + shift
-        aligned[t] = np.where(frame > 0, frame, np.nan)
+        frame = np.where(frame > 0, frame, np.nan)
+        if correction is not None:
+            used = np.flatnonzero(ok)[inlier]
+            frame = correct_depth(frame, tracks[idx[used], t], z[used], correction)
+        aligned[t] = frame
         fit[t] = scale, shift, int(inlier.sum())
     return aligned, fit
 
@@ -205,7 +213,7 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
     aligned, fit = align_frame_depths(inputs.depth, inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
                                       inputs.point_ok & ~inputs.is_dynamic, cam_from_world,
-                                      options.max_align_residual)
+                                      options.max_align_residual, options.correction)
     radius = options.mask_radius_px or inputs.mask_radius_px
     masks = dynamic_masks(inputs.tracks, inputs.visible, inputs.is_dynamic, inputs.work_size,
                           radius, aligned if options.mask_depth_rel > 0 else None,

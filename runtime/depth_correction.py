@@ -1,0 +1,119 @@
+"""Dense depth correction from sparse SfM depths: after a frame's depth has been scaled and
+shifted onto its static SfM points, what is left at those points (the network's shape
+error) is spread over the image by an edge-aware normalised convolution and divided out.
+
+A per-frame scale and shift cannot undo a monocular network's local errors (a wall bent
+by 10 %, an object pushed forward); the triangulated static points know the true depth at
+a few hundred pixels of every frame. The correction is multiplicative, in log depth,
+interpolated with a bilateral grid over (x, y, log depth): a point corrects the pixels
+near it on the same surface, not the background behind an edge. Far from every point the
+correction fades to none (a prior weight), so pixels with no evidence keep the aligned
+network depth.
+
+Conventions: pixels x right / y down, pixel centres on integers; depth = z-depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["CorrectionOptions", "correction_field", "correct_depth"]
+
+
+@dataclass(frozen=True)
+class CorrectionOptions:
+    """Settings of the sparse-to-dense depth correction."""
+
+    sigma_spacings: float = 2.0  # spatial Gaussian, in track spacings sqrt(h w / points)
+    depth_sigma: float = 0.1  # edge-aware bins: Gaussian in log depth (0.1 = ~10 % depth)
+    prior_points: float = 0.5  # weight of "no correction", in points at the kernel's peak
+    max_abs_log: float = 0.5  # points whose log ratio exceeds this are outliers, ignored
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_spacings", "depth_sigma", "prior_points", "max_abs_log"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
+                     sigma_px: float, depth_sigma: float, prior_points: float
+                     ) -> np.ndarray:
+    """Dense log-depth correction [h, w] from sparse log ratios.
+
+    depth [h, w] positive depth (NaN / <= 0: no depth, correction 0 there); xy [M, 2] pixels
+    of the sparse samples; log_ratio [M] = log(true z / depth) there. A bilateral grid:
+    samples splatted into (y, x, log-depth bin) with linear weights along the bins,
+    Gaussian blur of sigma_px in the image and depth_sigma in log depth, sliced at every
+    pixel's own log depth; the result is sum(w r) / (sum(w) + prior), so a pixel with
+    little nearby evidence keeps a correction near 0.
+    """
+    h, w = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    out = np.zeros((h, w), np.float64)
+    if not valid.any() or len(xy) == 0:
+        return out
+    logd = np.log(np.where(valid, depth, 1.0))
+    lo, hi = float(logd[valid].min()), float(logd[valid].max())
+    # bins one depth_sigma apart: the blur along bins below is then a [1, 2, 1]-ish kernel
+    num_bins = max(int(np.ceil((hi - lo) / depth_sigma)) + 1, 2)
+    xi = np.clip(np.round(xy[:, 0]).astype(np.int64), 0, w - 1)
+    yi = np.clip(np.round(xy[:, 1]).astype(np.int64), 0, h - 1)
+    sample_logd = logd[yi, xi]
+    pos = np.clip((sample_logd - lo) / depth_sigma, 0, num_bins - 1)
+    b0 = np.minimum(np.floor(pos).astype(np.int64), num_bins - 2)
+    frac = pos - b0
+    num = np.zeros((num_bins, h, w), np.float32)
+    den = np.zeros((num_bins, h, w), np.float32)
+    for b, wb in ((b0, 1.0 - frac), (b0 + 1, frac)):
+        np.add.at(num, (b, yi, xi), wb * log_ratio)
+        np.add.at(den, (b, yi, xi), wb)
+    # the kernel's peak value, so that prior_points is in units of "points right here"
+    peak = 1.0 / (2 * np.pi * sigma_px ** 2)
+    ksize = int(2 * np.ceil(3 * sigma_px) + 1)
+    for grid in (num, den):
+        for b in range(num_bins):
+            grid[b] = cv2.GaussianBlur(grid[b], (ksize, ksize), sigma_px,
+                                       borderType=cv2.BORDER_CONSTANT)
+        # Gaussian of one bin along log depth (bins are depth_sigma apart)
+        padded = np.pad(grid, ((1, 1), (0, 0), (0, 0)))
+        grid[:] = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
+    pix = np.clip((logd - lo) / depth_sigma, 0, num_bins - 1)
+    p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
+    pf = pix - p0
+    rows, cols = np.indices((h, w))
+    num_s = (1 - pf) * num[p0, rows, cols] + pf * num[p0 + 1, rows, cols]
+    den_s = (1 - pf) * den[p0, rows, cols] + pf * den[p0 + 1, rows, cols]
+    out[:] = num_s / (den_s + prior_points * peak * 0.5)  # 0.5: the bin kernel's peak
+    out[~valid] = 0.0
+    return out
+
+
+def correct_depth(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,
+                  options: CorrectionOptions | None = None) -> np.ndarray:
+    """Aligned depth [h, w] corrected towards the sparse true depths z [M] at pixels
+    xy [M, 2]; NaN stays NaN. Samples off the image, without depth or with a log ratio
+    beyond options.max_abs_log are ignored."""
+    options = options or CorrectionOptions()
+    depth = np.asarray(depth, np.float64)
+    h, w = depth.shape
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    z = np.asarray(z, np.float64).reshape(-1)
+    if len(xy) != len(z):
+        raise ValueError(f"xy [M, 2] and z [M] disagree: {xy.shape} and {z.shape}")
+    finite = np.isfinite(xy).all(1)
+    xi, yi = (np.round(np.where(finite[:, None], xy, -1.0)).astype(np.int64).T)
+    inside = finite & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    d = np.full(len(z), np.nan)
+    d[inside] = depth[yi[inside], xi[inside]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.log(z / d)
+    use = inside & np.isfinite(r) & (np.abs(r) <= options.max_abs_log)
+    if not use.any():
+        return depth.copy()
+    sigma_px = options.sigma_spacings * max(float(np.sqrt(h * w / use.sum())), 1.0)
+    field = correction_field(depth, xy[use], r[use], sigma_px, options.depth_sigma,
+                             options.prior_points)
+    return depth * np.exp(field)
