@@ -53,8 +53,8 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
-from dataclasses import asdict  # noqa: E402
 import time  # noqa: E402
+from dataclasses import asdict  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
@@ -72,6 +72,7 @@ from metrics.cloud import (  # noqa: E402
 )
 from runtime.depth_correction import CorrectionOptions  # noqa: E402
 from runtime.fusion import FusionOptions, backproject, read_ply  # noqa: E402
+from runtime.photometric_depth import PhotometricOptions  # noqa: E402
 from runtime.scene_fusion import FusionInputs, fuse_inputs, mask_radius_for  # noqa: E402
 
 log = logging.getLogger("fusion_bench")
@@ -382,6 +383,8 @@ def main(argv: list[str] | None = None) -> int:
                         default=CorrectionOptions.depth_sigma)
     parser.add_argument("--correction-prior", type=float,
                         default=CorrectionOptions.prior_points)
+    parser.add_argument("--no-photometric", action="store_true",
+                        help="no plane-sweep refinement of the aligned depth")
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fusion.json"))
     parser.add_argument("--render-synth", type=Path, default=None,
@@ -410,7 +413,9 @@ def main(argv: list[str] | None = None) -> int:
                                     sigma_spacings=args.correction_sigma,
                                     depth_sigma=args.correction_depth_sigma,
                                     prior_points=args.correction_prior)
-                                if args.correction_sigma > 0 else None)
+                                if args.correction_sigma > 0 else None,
+                                photometric=None if args.no_photometric
+                                else PhotometricOptions())
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")

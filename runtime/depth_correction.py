@@ -20,16 +20,17 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CorrectionOptions", "correction_field", "correct_depth"]
+__all__ = ["CorrectionOptions", "correction_field", "correct_depth",
+           "correct_depth_with_confidence"]
 
 
 @dataclass(frozen=True)
 class CorrectionOptions:
     """Settings of the sparse-to-dense depth correction."""
 
-    sigma_spacings: float = 2.0  # spatial Gaussian, in track spacings sqrt(h w / points)
+    sigma_spacings: float = 1.0  # spatial Gaussian, in track spacings sqrt(h w / points)
     depth_sigma: float = 0.1  # edge-aware bins: Gaussian in log depth (0.1 = ~10 % depth)
-    prior_points: float = 0.5  # weight of "no correction", in points at the kernel's peak
+    prior_points: float = 0.2  # weight of "no correction", in points at the kernel's peak
     max_abs_log: float = 0.5  # points whose log ratio exceeds this are outliers, ignored
 
     def __post_init__(self) -> None:
@@ -40,21 +41,22 @@ class CorrectionOptions:
 
 def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
                      sigma_px: float, depth_sigma: float, prior_points: float
-                     ) -> np.ndarray:
-    """Dense log-depth correction [h, w] from sparse log ratios.
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Dense log-depth correction [h, w] from sparse log ratios, and its confidence.
 
     depth [h, w] positive depth (NaN / <= 0: no depth, correction 0 there); xy [M, 2] pixels
     of the sparse samples; log_ratio [M] = log(true z / depth) there. A bilateral grid:
     samples splatted into (y, x, log-depth bin) with linear weights along the bins,
     Gaussian blur of sigma_px in the image and depth_sigma in log depth, sliced at every
     pixel's own log depth; the result is sum(w r) / (sum(w) + prior), so a pixel with
-    little nearby evidence keeps a correction near 0.
+    little nearby evidence keeps a correction near 0. The confidence [h, w] is
+    sum(w) / (sum(w) + prior) in [0, 1): how much of the correction is evidence.
     """
     h, w = depth.shape
     valid = np.isfinite(depth) & (depth > 0)
     out = np.zeros((h, w), np.float64)
     if not valid.any() or len(xy) == 0:
-        return out
+        return out, np.zeros((h, w))
     logd = np.log(np.where(valid, depth, 1.0))
     lo, hi = float(logd[valid].min()), float(logd[valid].max())
     # bins one depth_sigma apart: the blur along bins below is then a [1, 2, 1]-ish kernel
@@ -86,9 +88,12 @@ def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
     rows, cols = np.indices((h, w))
     num_s = (1 - pf) * num[p0, rows, cols] + pf * num[p0 + 1, rows, cols]
     den_s = (1 - pf) * den[p0, rows, cols] + pf * den[p0 + 1, rows, cols]
-    out[:] = num_s / (den_s + prior_points * peak * 0.5)  # 0.5: the bin kernel's peak
+    prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
+    out[:] = num_s / (den_s + prior)
+    confidence = np.asarray(den_s / (den_s + prior), np.float64)
     out[~valid] = 0.0
-    return out
+    confidence[~valid] = 0.0
+    return out, confidence
 
 
 def correct_depth(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,
@@ -96,6 +101,14 @@ def correct_depth(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,
     """Aligned depth [h, w] corrected towards the sparse true depths z [M] at pixels
     xy [M, 2]; NaN stays NaN. Samples off the image, without depth or with a log ratio
     beyond options.max_abs_log are ignored."""
+    return correct_depth_with_confidence(depth, xy, z, options)[0]
+
+
+def correct_depth_with_confidence(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,
+                                  options: CorrectionOptions | None = None
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+    """`correct_depth` and the correction's confidence [h, w] in [0, 1) (see
+    `correction_field`; 0 where no sample reaches)."""
     options = options or CorrectionOptions()
     depth = np.asarray(depth, np.float64)
     h, w = depth.shape
@@ -112,8 +125,8 @@ def correct_depth(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,
         r = np.log(z / d)
     use = inside & np.isfinite(r) & (np.abs(r) <= options.max_abs_log)
     if not use.any():
-        return depth.copy()
+        return depth.copy(), np.zeros((h, w))
     sigma_px = options.sigma_spacings * max(float(np.sqrt(h * w / use.sum())), 1.0)
-    field = correction_field(depth, xy[use], r[use], sigma_px, options.depth_sigma,
-                             options.prior_points)
-    return depth * np.exp(field)
+    field, confidence = correction_field(depth, xy[use], r[use], sigma_px,
+                                         options.depth_sigma, options.prior_points)
+    return depth * np.exp(field), confidence

@@ -21,10 +21,12 @@ from tqdm import tqdm
 
 from .depth_correction import CorrectionOptions
 from .fusion import FusionOptions, write_ply
+from .photometric_depth import PhotometricOptions
 from .scene_fusion import (
     FusionInputsMissing,
     SceneCloud,
     fuse_inputs,
+    fusion_passes,
     load_fusion_inputs,
     save_depth_maps,
 )
@@ -98,6 +100,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-std", type=float, default=d.outlier_std_ratio,
                    help="statistical outlier removal: std ratio")
     p.add_argument("--no-dynamic", action="store_true", help="static cloud only")
+    p.add_argument("--no-photometric", action="store_true",
+                   help="no plane-sweep refinement of the aligned depth against "
+                        "neighbour frames (faster, less accurate)")
     p.add_argument("--correction-sigma", type=float,
                    default=d.correction.sigma_spacings if d.correction else 0.0,
                    help="correct each aligned depth map towards its static SfM points: "
@@ -126,13 +131,15 @@ def main(argv: list[str] | None = None) -> int:
                                 dynamic=not args.no_dynamic,
                                 correction=(CorrectionOptions(
                                     sigma_spacings=args.correction_sigma)
-                                    if args.correction_sigma != 0 else None))
+                                    if args.correction_sigma != 0 else None),
+                                photometric=None if args.no_photometric
+                                else PhotometricOptions())
         inputs = load_fusion_inputs(out_dir)
     except (FusionInputsMissing, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     T = inputs.frames.shape[0]
-    with tqdm(total=T * (2 if options.dynamic else 1), desc="fuse", unit="frame",
+    with tqdm(total=T * fusion_passes(options), desc="fuse", unit="frame",
               disable=args.quiet, leave=False) as bar:
         cloud, aligned, fit = fuse_inputs(inputs, options, progress=bar.update)
     aligned_frames = int(np.isfinite(fit[:, 0]).sum())

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .depth_correction import CorrectionOptions
+from .photometric_depth import PhotometricOptions
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -54,6 +55,8 @@ class FusionOptions:
     correction: CorrectionOptions | None = CorrectionOptions()  # aligned depth corrected
     #   towards the static SfM points between them (runtime/depth_correction.py); None:
     #   one scale and shift per frame only
+    photometric: PhotometricOptions | None = PhotometricOptions()  # then refined by a local
+    #   plane sweep against neighbour frames (runtime/photometric_depth.py); None: off
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
     #                         memory stays bounded on long clips (the grid grows with the
     #                         surface it has seen; the legacy volume of one 48-frame 320x240

@@ -32,7 +32,7 @@ from .fusion import FusionOptions
 from .lk_backend import LkTracker
 from .lk_refine import RefineOptions
 from .results import Result
-from .scene_fusion import FusionInputs, fuse_inputs, mask_radius_for
+from .scene_fusion import FusionInputs, fuse_inputs, fusion_passes, mask_radius_for
 from .sessions import ModelsMissingError, OnnxTracker
 from .static_camera import StaticCameraOptions, detect_static_camera
 from .streaming import StreamOptions, track_stream
@@ -283,7 +283,7 @@ class Pipeline:
         if opts.fuse and depth_maps is not None and rec.status == "ok":
             points, colors, frame_index, aligned = self._fuse(
                 work, depth_maps, tracks_work, stream, is_dynamic, rec, work_K, input_size,
-                work_size, info)
+                work_size, info, progress)
         elif rec.status == "ok":  # no depth: the cloud is the triangulated static tracks
             ok = rec.point_inlier
             points = rec.points[ok]
@@ -387,7 +387,8 @@ class Pipeline:
 
     def _fuse(self, work: np.ndarray, depth_maps: np.ndarray, tracks_work: np.ndarray, stream,
               is_dynamic: np.ndarray, rec: sfm.Reconstruction, K: np.ndarray,
-              input_size: tuple[int, int], work_size: tuple[int, int], info: dict):
+              input_size: tuple[int, int], work_size: tuple[int, int], info: dict,
+              progress: bool = False):
         """Aligned depth fused into (points [M, 3], colours [M, 3], frame index [M]), and
         the aligned depth [T, h, w]."""
         radius = mask_radius_for(stream.visible, work_size)
@@ -397,6 +398,10 @@ class Pipeline:
                               visible=stream.visible, is_dynamic=is_dynamic,
                               sfm_points=rec.points, point_ok=rec.point_inlier,
                               image_size=input_size, mask_radius_px=radius)
-        cloud, aligned, fit = fuse_inputs(inputs, self.options.fusion)
+        total = len(work) * fusion_passes(self.options.fusion)
+        with tqdm(total=total, desc="fuse", unit="frame", disable=not progress,
+                  leave=False) as bar:
+            cloud, aligned, fit = fuse_inputs(inputs, self.options.fusion,
+                                              progress=bar.update)
         info["depth_aligned_frames"] = int(np.isfinite(fit[:, 0]).sum())
         return (*cloud.combined(), aligned)

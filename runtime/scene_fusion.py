@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .dense_labels import dynamic_mask
-from .depth_correction import CorrectionOptions, correct_depth
+from .depth_correction import CorrectionOptions, correct_depth, correct_depth_with_confidence
 from .fusion import (
     FusionOptions,
     Progress,
@@ -37,9 +37,11 @@ from .fusion import (
     fuse_static,
     median_depth,
 )
+from .photometric_depth import refine_depth_photometric
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
-           "DEPTH_DIR", "align_frame_depths", "dynamic_masks", "fuse_scene", "fuse_inputs",
+           "DEPTH_DIR", "align_frame_depths", "aligned_sigma", "frame_points", "dynamic_masks",
+           "fuse_scene", "fuse_inputs", "fusion_passes",
            "mask_radius_for", "save_fusion_inputs", "load_fusion_inputs", "save_depth_maps"]
 
 MIN_ALIGN_POINTS = 8  # static points a frame needs for its scale and shift
@@ -81,6 +83,48 @@ def _sample_nearest(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def frame_points(tracks: np.ndarray, visible: np.ndarray, static_points: np.ndarray,
+                 point_ok: np.ndarray, cam_from_world: np.ndarray, t: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Frame t's trusted static SfM points as (pixels xy [M, 2], z-depth [M]) in front of
+    the camera; tracks [N, T, 2], visible [N, T], static_points [N, 3] (NaN: none),
+    point_ok [N], cam_from_world [T, 4, 4] (NaN rows: not registered: no points)."""
+    if not np.all(np.isfinite(cam_from_world[t])):
+        return np.zeros((0, 2)), np.zeros(0)
+    idx = np.flatnonzero(point_ok & visible[:, t] & np.all(np.isfinite(static_points), 1))
+    z = static_points[idx] @ cam_from_world[t, 2, :3] + cam_from_world[t, 2, 3]
+    front = z > 0
+    return tracks[idx[front], t].astype(np.float64), z[front]
+
+
+def _held_out_error(frame: np.ndarray, xy: np.ndarray, z: np.ndarray,
+                    correction: CorrectionOptions | None) -> float:
+    """Median |log(z / depth)| at sparse points a frame's depth was not corrected with:
+    every other point, the depth corrected towards the rest (correction None: at all the
+    points, which two numbers per frame hardly overfit)."""
+    if correction is not None:
+        frame = correct_depth(frame, xy[0::2], z[0::2], correction)
+        xy, z = xy[1::2], z[1::2]
+    d = _sample_nearest(frame, xy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.abs(np.log(z / d))
+    r = r[np.isfinite(r)]
+    return float(np.median(r)) if len(r) else float("nan")
+
+
+def aligned_sigma(aligned: np.ndarray, xy: np.ndarray, z: np.ndarray, fit: np.ndarray,
+                  correction: CorrectionOptions | None) -> np.ndarray:
+    """Uncertainty [h, w] (log depth) of one aligned depth map: the held-out error with the
+    correction where the correction is confident, that of scale and shift alone where no
+    point reaches (fit: the frame's row of `align_frame_depths`; xy [M, 2], z [M]: its
+    points)."""
+    plain = float(fit[4])
+    if correction is None or not np.isfinite(fit[3]):
+        return np.full(aligned.shape, plain)
+    _, confidence = correct_depth_with_confidence(aligned, xy, z, correction)
+    return np.sqrt(confidence * fit[3] ** 2 + (1 - confidence) * plain ** 2)
+
+
 def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
                        static_points: np.ndarray, point_ok: np.ndarray,
                        cam_from_world: np.ndarray, max_rel_residual: float = 0.0,
@@ -97,20 +141,19 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
     correction: after the fit, the depth is corrected towards the inlier points' SfM depth
     by `runtime.depth_correction.correct_depth` (None: scale and shift only).
     Returns aligned depth [T, h, w] float32 (NaN where a frame could not be aligned or the
-    result is not in front of the camera) and per frame (scale, shift, points used) [T, 3].
+    result is not in front of the camera) and per frame [T, 5]: scale, shift, points used,
+    and the depth's error at held-out points (median |log(z / depth)|, see
+    `_held_out_error`) with the correction (NaN without one) and with scale and shift only.
     """
     T = depths.shape[0]
     aligned = np.full(depths.shape, np.nan, np.float32)
-    fit = np.full((T, 3), np.nan)
+    fit = np.full((T, 5), np.nan)
     for t in range(T):
-        if not np.all(np.isfinite(cam_from_world[t])):
+        xy, z = frame_points(tracks, visible, static_points, point_ok, cam_from_world, t)
+        if len(z) < MIN_ALIGN_POINTS:
             continue
-        idx = np.flatnonzero(point_ok & visible[:, t] & np.all(np.isfinite(static_points), 1))
-        if idx.size < MIN_ALIGN_POINTS:
-            continue
-        z = static_points[idx] @ cam_from_world[t, 2, :3] + cam_from_world[t, 2, 3]
-        d = _sample_nearest(depths[t], tracks[idx, t])
-        ok = np.isfinite(d) & (z > 0)
+        d = _sample_nearest(depths[t], xy)
+        ok = np.isfinite(d)
         if ok.sum() < MIN_ALIGN_POINTS:
             continue
         scale, shift, inlier = align_depth_scale_shift(d[ok], z[ok])
@@ -121,11 +164,14 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
             continue
         frame = scale * depths[t].astype(np.float64) + shift
         frame = np.where(frame > 0, frame, np.nan)
+        used = np.flatnonzero(ok)[inlier]
+        plain = _held_out_error(frame, xy[used], z[used], None)
+        corrected = np.nan
         if correction is not None:
-            used = np.flatnonzero(ok)[inlier]
-            frame = correct_depth(frame, tracks[idx[used], t], z[used], correction)
+            corrected = _held_out_error(frame, xy[used], z[used], correction)
+            frame = correct_depth(frame, xy[used], z[used], correction)
         aligned[t] = frame
-        fit[t] = scale, shift, int(inlier.sum())
+        fit[t] = scale, shift, len(used), corrected, plain
     return aligned, fit
 
 
@@ -201,24 +247,41 @@ class FusionInputs:
         return int(self.frames.shape[2]), int(self.frames.shape[1])
 
 
+def fusion_passes(options: FusionOptions) -> int:
+    """How many times `fuse_inputs` reports each frame to its progress callback."""
+    return 1 + int(options.dynamic) + int(options.photometric is not None)
+
+
 def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                 progress: Progress | None = None
                 ) -> tuple[SceneCloud, np.ndarray, np.ndarray]:
-    """Align, mask and fuse: (cloud, aligned depth [T, h, w], per-frame fit [T, 3] of
+    """Align, mask and fuse: (cloud, aligned depth [T, h, w], per-frame fit [T, 5] of
     `align_frame_depths`). options.mask_radius_px overrides the saved radius."""
     options = options or FusionOptions()
     cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
     ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
     cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
+    static_ok = inputs.point_ok & ~inputs.is_dynamic
     aligned, fit = align_frame_depths(inputs.depth, inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
-                                      inputs.point_ok & ~inputs.is_dynamic, cam_from_world,
+                                      static_ok, cam_from_world,
                                       options.max_align_residual, options.correction)
     radius = options.mask_radius_px or inputs.mask_radius_px
     masks = dynamic_masks(inputs.tracks, inputs.visible, inputs.is_dynamic, inputs.work_size,
                           radius, aligned if options.mask_depth_rel > 0 else None,
                           options.mask_depth_rel or 1.0)
     world_from_cam = np.where(ok[:, None, None], inputs.world_from_cam, np.nan)
+    if options.photometric is not None:
+        points = [frame_points(inputs.tracks, inputs.visible, inputs.sfm_points, static_ok,
+                               cam_from_world, t) for t in range(len(aligned))]
+
+        def prior_sigma(t: int) -> np.ndarray:
+            return aligned_sigma(aligned[t], *points[t], fit[t], options.correction)
+
+        aligned, _ = refine_depth_photometric(inputs.frames, aligned, inputs.K,
+                                              world_from_cam, masks, options.photometric,
+                                              points=points, prior_sigma=prior_sigma,
+                                              progress=progress)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
                        progress)
     return cloud, aligned, fit

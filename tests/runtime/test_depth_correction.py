@@ -4,7 +4,12 @@ and pixels without evidence are left alone, bad samples are ignored."""
 import numpy as np
 import pytest
 
-from runtime.depth_correction import CorrectionOptions, correct_depth, correction_field
+from runtime.depth_correction import (
+    CorrectionOptions,
+    correct_depth,
+    correct_depth_with_confidence,
+    correction_field,
+)
 
 
 def _grid_samples(h: int, w: int, step: int) -> np.ndarray:
@@ -66,6 +71,11 @@ def test_bad_samples_are_ignored():
 def test_the_field_is_the_weighted_mean_where_evidence_is_dense():
     depth = np.full((48, 48), 1.0)
     xy = _grid_samples(48, 48, 2)
-    field = correction_field(depth, xy, np.full(len(xy), 0.1), sigma_px=3.0,
-                             depth_sigma=0.1, prior_points=0.0)
+    field, confidence = correction_field(depth, xy, np.full(len(xy), 0.1), sigma_px=3.0,
+                                         depth_sigma=0.1, prior_points=0.0)
     assert np.allclose(field[10:38, 10:38], 0.1, atol=1e-4)
+    assert np.allclose(confidence[10:38, 10:38], 1.0)
+    # with a prior, confidence falls with the evidence: dense grid > one lone sample
+    _, dense = correct_depth_with_confidence(depth, xy, np.full(len(xy), 1.1))
+    _, lone = correct_depth_with_confidence(depth, xy[:1], np.full(1, 1.1))
+    assert dense[24, 24] > 0.95 > lone[1, 1] > lone[40, 40]

@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import synth
+from runtime.depth_correction import CorrectionOptions
 from runtime.fusion import FusionOptions, backproject
 from runtime.results import Result
 from runtime.scene_fusion import (
@@ -12,6 +13,7 @@ from runtime.scene_fusion import (
     FusionInputs,
     FusionInputsMissing,
     align_frame_depths,
+    aligned_sigma,
     dynamic_masks,
     fuse_inputs,
     load_fusion_inputs,
@@ -59,6 +61,24 @@ def test_alignment_undoes_a_per_frame_scale_and_shift(clip):
     np.testing.assert_allclose(fit[good, 1], ab[good, 1], atol=0.01 * median)
     err = np.abs(aligned[good] - clip.depth[good]) / clip.depth[good]
     assert np.nanmedian(err) < 0.01
+    assert np.all(fit[good, 4] < 0.01)  # held-out error of an exact affine depth
+
+
+def test_the_held_out_error_measures_a_distorted_depth(clip):
+    rel, _ = _affine(clip.depth)
+    h, w = rel.shape[1:]
+    bend = 1 + 0.1 * np.sin(np.linspace(0, 3 * np.pi, w))[None, None, :]  # +-10 % in x
+    inputs = _inputs(clip, rel * bend)
+    cam_from_world = np.linalg.inv(clip.world_from_cam)
+    args = (inputs.depth, inputs.tracks, clip.visible, inputs.sfm_points, inputs.point_ok,
+            cam_from_world)
+    plain, fit_plain = align_frame_depths(*args)
+    fixed, fit_fixed = align_frame_depths(*args, correction=CorrectionOptions())
+    assert np.all(fit_plain[:, 4] > 0.02) and np.isnan(fit_plain[:, 3]).all()
+    assert np.all(fit_fixed[:, 3] < fit_plain[:, 4])
+    def err(a):
+        return np.nanmedian(np.abs(a / clip.depth - 1)[~clip.masks])
+    assert err(fixed) < 0.6 * err(plain)
 
 
 def test_a_depth_map_that_disagrees_with_the_points_is_not_aligned(clip):
@@ -71,7 +91,7 @@ def test_a_depth_map_that_disagrees_with_the_points_is_not_aligned(clip):
             cam_from_world)
     kept, fit_kept = align_frame_depths(*args)  # no gate: frame 4 gets a (bad) fit
     gated, fit = align_frame_depths(*args, max_rel_residual=0.2)
-    assert np.isfinite(fit_kept[4]).all() and np.isfinite(kept[4]).any()
+    assert np.isfinite(fit_kept[4, [0, 1, 2, 4]]).all() and np.isfinite(kept[4]).any()
     assert np.isnan(gated[4]).all() and np.isnan(fit[4]).all()
     others = [t for t in range(clip.num_frames) if t != 4]
     np.testing.assert_array_equal(fit[others], fit_kept[others])
@@ -145,3 +165,14 @@ def test_missing_or_broken_inputs_give_clear_errors(tmp_path):
     np.savez(tmp_path / FUSION_INPUTS_FILE, frames=np.zeros((2, 4, 4, 3), np.uint8))
     with pytest.raises(ValueError, match="missing"):
         load_fusion_inputs(tmp_path)
+
+
+def test_the_aligned_depths_uncertainty_grows_away_from_the_points():
+    depth = np.full((48, 64), 2.0)
+    xy = np.array([[x, y] for y in range(2, 48, 4) for x in range(2, 20, 4)], np.float64)
+    fit = np.array([1.0, 0.0, len(xy), 0.01, 0.08])  # corrected / plain held-out errors
+    sigma = aligned_sigma(depth, xy, np.full(len(xy), 2.0), fit, CorrectionOptions())
+    assert sigma[24, 10] == pytest.approx(0.01, abs=0.005)  # among the points
+    assert sigma[24, 62] == pytest.approx(0.08, abs=0.005)  # far from every point
+    plain = aligned_sigma(depth, xy, np.full(len(xy), 2.0), fit, None)
+    np.testing.assert_array_equal(plain, 0.08)

@@ -1,0 +1,261 @@
+"""Aligned video depth refined by multi-view photometric consistency with the SfM cameras.
+
+A monocular network gets the layout of a frame right and its depths wrong by 5-20 % in
+places; the SfM has put every registered camera in one frame of reference. So each
+pixel's depth is searched in a narrow band around its aligned depth (a local plane sweep:
+the whole depth map scaled by one factor per hypothesis, so the network's slant within a
+matching window is kept): for every hypothesis the frame is warped into a few neighbour
+frames and compared by zero-mean normalised cross-correlation over a small window; the
+best factor (with a parabola through its neighbours for sub-step precision) replaces the
+depth where the match is confident, elsewhere the aligned depth stays. Dynamic pixels
+are left alone (the neighbours see the mover elsewhere).
+
+Hand-written on OpenCV's remap and box filter rather than an MVS library: the ones on
+PyPI (COLMAP's patch-match via pycolmap) need CUDA, and Open3D has no stereo.
+
+Conventions: pixels x right / y down, pixel centres on integers, OpenCV camera axes,
+world_from_cam camera-to-world, depth = z-depth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
+
+__all__ = ["PhotometricOptions", "refine_depth_photometric", "neighbour_frames",
+           "plane_sweep_frame"]
+
+
+@dataclass(frozen=True)
+class PhotometricOptions:
+    """Settings of the local plane sweep."""
+
+    offsets: tuple[int, ...] = (-12, -6, 6, 12)  # neighbour frames, relative to the frame
+    search_rel: float = 0.6  # coarse hypotheses span depth x exp(+-search_rel)
+    num_hypotheses: int = 25  # coarse steps over that band (13: median error 4.2 % vs 3.7 %)
+    num_fine: int = 5  # then this many around each pixel's best, one coarse step each way
+    window_px: int = 7  # ZNCC window side
+    best_of: int = 2  # mean of the best this many neighbours' costs (occlusions)
+    max_cost: float = 0.3  # 1 - ZNCC above this: no confident match, keep the aligned depth
+    min_std: float = 0.5  # grey-level std (0-255) a window needs to be matched at all
+    min_parallax: float = 1.0  # px a pixel moves in its best_of-th view per unit of log
+    #   depth; below it there is no match at all (forward motion near the focus of
+    #   expansion, far background); above it the parallax sets the match's uncertainty
+    match_px: float = 0.3  # matching error in px, where a frame's SfM points cannot tell
+
+    def __post_init__(self) -> None:
+        if not self.offsets or 0 in self.offsets:
+            raise ValueError(f"offsets must be non-empty and non-zero, got {self.offsets}")
+        if (min(self.num_hypotheses, self.num_fine, self.window_px) < 3
+                or self.window_px % 2 == 0):
+            raise ValueError("num_hypotheses and num_fine must be >= 3 and window_px odd and "
+                             f">= 3, got {self.num_hypotheses}, {self.num_fine} and "
+                             f"{self.window_px}")
+        if not (self.search_rel > 0 and self.max_cost > 0 and self.best_of >= 1):
+            raise ValueError("search_rel and max_cost must be positive, best_of >= 1")
+
+
+def neighbour_frames(t: int, usable: np.ndarray, offsets: tuple[int, ...]) -> list[int]:
+    """Frames t + offset that exist and are usable (usable [T] bool)."""
+    T = len(usable)
+    return [t + o for o in offsets if 0 <= t + o < T and usable[t + o]]
+
+
+def _box_mean(image: np.ndarray, window: int) -> np.ndarray:
+    return cv2.boxFilter(image, cv2.CV_32F, (window, window), normalize=True,
+                         borderType=cv2.BORDER_REFLECT)
+
+
+def _zncc_cost(gray: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray,
+               views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], depth: np.ndarray,
+               options: PhotometricOptions) -> np.ndarray:
+    """1 - ZNCC [h, w] of the frame against its neighbours warped through depth [h, w];
+    mean of the best `best_of` views, inf where fewer see the whole window."""
+    h, w = depth.shape
+    win = options.window_px
+    d = depth.ravel().astype(np.float32)
+    # the best_of smallest costs, kept sorted by insertion (np.sort over the view axis
+    # took a quarter of the sweep's time)
+    best = [np.full((h, w), np.inf, np.float32) for _ in range(options.best_of)]
+    for n_gray, krr, kt in views:
+        q = krr * d + kt  # [3, hw]: K (R_rel ray d + t_rel)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = q[0] / q[2], q[1] / q[2]
+        ok = (q[2] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        map_x = np.where(ok, u, -1).reshape(h, w).astype(np.float32)
+        map_y = np.where(ok, v, -1).reshape(h, w).astype(np.float32)
+        # no NaN borders: OpenCV's box filter keeps running sums that NaN would poison
+        warped = cv2.remap(n_gray, map_x, map_y, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        inside = _box_mean(ok.reshape(h, w).astype(np.float32), win)
+        mu_w = _box_mean(warped, win)
+        var_w = np.maximum(_box_mean(warped * warped, win) - mu_w ** 2, 0.0)
+        cov = _box_mean(gray * warped, win) - mu_r * mu_w
+        zncc = cov / np.sqrt(var_r * var_w + 1e-6)
+        c = np.where(inside > 0.999, 1.0 - zncc, np.inf).astype(np.float32)
+        for j in range(options.best_of):
+            best[j], c = np.minimum(best[j], c), np.maximum(best[j], c)
+    return sum(best) / options.best_of
+
+
+def _parallax(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], depth: np.ndarray,
+              options: PhotometricOptions) -> np.ndarray:
+    """Pixels of image motion per unit of log depth [h, w] around depth [h, w], in the
+    view ranked best_of-th by that motion (the cost averages the best_of views)."""
+    h, w = depth.shape
+    d = depth.ravel()
+    eps = 0.05
+    motion = []
+    for _, krr, kt in views:
+        ends = []
+        for f in (np.exp(-eps), np.exp(eps)):
+            q = krr * (d * f) + kt
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ends.append(q[:2] / q[2])
+        step = np.linalg.norm(ends[1] - ends[0], axis=0) / (2 * eps)
+        motion.append(np.where(np.isfinite(step), step, 0.0).reshape(h, w))
+    ranked = np.sort(np.stack(motion), axis=0)[::-1]
+    return ranked[min(options.best_of, len(motion)) - 1]
+
+
+def _sweep(cost_of, depth: np.ndarray, log_factors: np.ndarray, centre: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, the best of depth x exp(centre + log_factors[k]): (best log factor,
+    its cost, parabola offset in steps, whether the best is inside the band) [h, w]."""
+    costs = np.stack([cost_of(depth * np.exp(centre + lf)) for lf in log_factors])
+    best = np.argmin(costs, axis=0)
+    rows, cols = np.indices(depth.shape)
+    c0 = costs[best, rows, cols]
+    inner = (best > 0) & (best < len(log_factors) - 1)
+    cm = costs[np.clip(best - 1, 0, None), rows, cols]
+    cp = costs[np.clip(best + 1, None, len(log_factors) - 1), rows, cols]
+    with np.errstate(divide="ignore", invalid="ignore"):  # inf - inf where nothing matched
+        denom = cm - 2 * c0 + cp
+        offset = np.where(inner & np.isfinite(denom) & (denom > 0), 0.5 * (cm - cp) / denom,
+                          0.0)
+    return centre + log_factors[best], c0, np.clip(offset, -0.5, 0.5), inner
+
+
+def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                      cam_from_world: np.ndarray, neighbours: list[tuple[np.ndarray,
+                                                                        np.ndarray]],
+                      options: PhotometricOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Best depth per pixel of one frame and its cost, coarse to fine.
+
+    gray [h, w] float32 grey levels; depth [h, w] aligned depth (NaN: none); K [3, 3];
+    cam_from_world [4, 4] of this frame; neighbours: (gray [h, w] float32,
+    cam_from_world [4, 4]) of each neighbour frame. Returns the refined depth [h, w] (NaN
+    where depth is NaN), the matching cost [h, w] (1 - ZNCC at the best depth, mean of
+    the best `best_of` neighbours; inf where nothing could be matched, the texture is too
+    weak, the parallax too small or the best depth lies at the edge of the search band)
+    and the parallax [h, w] (px of image motion per unit of log depth, see `_parallax`).
+    """
+    h, w = depth.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))  # [3, hw]
+    world_from_cam = np.linalg.inv(cam_from_world)
+    views = []
+    for n_gray, n_cam_from_world in neighbours:
+        rel = n_cam_from_world @ world_from_cam
+        # float32: the warps need ~1e-3 px, and the sweep is arithmetic-bound
+        views.append((n_gray, (K @ rel[:3, :3] @ rays).astype(np.float32),
+                      (K @ rel[:3, 3])[:, None].astype(np.float32)))
+    parallax = _parallax(views, np.where(np.isfinite(depth), depth, 1.0), options)
+    mu_r = _box_mean(gray, options.window_px)
+    var_r = np.maximum(_box_mean(gray * gray, options.window_px) - mu_r ** 2, 0.0)
+    base = np.where(np.isfinite(depth), depth, 1.0)
+
+    def cost_of(d: np.ndarray) -> np.ndarray:
+        return _zncc_cost(gray, mu_r, var_r, views, d, options)
+
+    coarse = np.linspace(-options.search_rel, options.search_rel, options.num_hypotheses)
+    step = coarse[1] - coarse[0]
+    log_f, _, _, inner = _sweep(cost_of, base, coarse, np.zeros((h, w)))
+    fine = np.linspace(-step, step, options.num_fine)
+    log_f, c0, offset, _ = _sweep(cost_of, base, fine, log_f)
+    log_f = log_f + offset * (fine[1] - fine[0])
+    refined = np.where(np.isfinite(depth), base * np.exp(log_f), np.nan)
+    c0 = np.where(inner & (var_r >= options.min_std ** 2) & (parallax >= options.min_parallax),
+                  c0, np.inf)
+    return refined.astype(np.float32), c0.astype(np.float32), parallax.astype(np.float32)
+
+
+def _match_px(refined: np.ndarray, take: np.ndarray, parallax: np.ndarray,
+              xy: np.ndarray, z: np.ndarray, default: float) -> float:
+    """A frame's matching error in pixels: the median of |log(z / matched depth)| x
+    parallax at the SfM points xy [M, 2] (z [M]) that fall on matched pixels (take [h, w]);
+    `default` when fewer than MIN_ERROR_POINTS do."""
+    h, w = refined.shape
+    xi, yi = np.round(xy[:, 0]).astype(np.int64), np.round(xy[:, 1]).astype(np.int64)
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    xi, yi, z = xi[inside], yi[inside], z[inside]
+    on = take[yi, xi]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        px = np.abs(np.log(z[on] / refined[yi[on], xi[on]])) * parallax[yi[on], xi[on]]
+    px = px[np.isfinite(px)]
+    return float(np.median(px)) if len(px) >= MIN_ERROR_POINTS else default
+
+
+def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarray,
+                             world_from_cam: np.ndarray, dynamic_masks: np.ndarray,
+                             options: PhotometricOptions | None = None,
+                             points: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                             prior_sigma: Callable[[int], np.ndarray] | None = None,
+                             progress: Callable[[int], None] | None = None
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Aligned depths [T, h, w] refined where neighbour frames confirm them.
+
+    frames [T, h, w, 3] uint8 RGB; depths [T, h, w] aligned depth (NaN: none; such frames
+    are neither refined nor used as neighbours); K [3, 3]; world_from_cam [T, 4, 4] (NaN:
+    not registered); dynamic_masks [T, h, w] bool (left alone).
+    points: per frame the static SfM points (xy [M, 2], z [M]); they calibrate the match:
+    its error in pixels is the median of |log(z / match)| x parallax there (options.match_px
+    without them). prior_sigma(t): the aligned depth's uncertainty [h, w] in log depth.
+    With it each matched pixel takes the inverse-variance mean of the two log depths, the
+    match's sigma being its pixel error over the pixel's parallax (an accurate prior is
+    kept, a poor one replaced where the parallax allows); without it matched pixels are
+    replaced.
+    Returns the depths [T, h, w] float32 and the mean weight the matched depth got over
+    each frame's matched pixels (0 where none) [T].
+    """
+    options = options or PhotometricOptions()
+    T = len(depths)
+    if frames.shape[:3] != depths.shape or dynamic_masks.shape != depths.shape:
+        raise ValueError(f"frames {frames.shape}, depths {depths.shape} and masks "
+                         f"{dynamic_masks.shape} must agree in [T, h, w]")
+    usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
+              & np.array([np.isfinite(d).any() for d in depths]))
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in frames]
+    cam_from_world = np.full_like(world_from_cam, np.nan)
+    cam_from_world[usable] = np.linalg.inv(world_from_cam[usable])
+    out = np.array(depths, np.float32, copy=True)
+    weight = np.zeros(T)
+    for t in range(T):
+        near = neighbour_frames(t, usable, options.offsets) if usable[t] else []
+        if len(near) >= options.best_of:
+            refined, cost, parallax = plane_sweep_frame(
+                gray[t], depths[t], K, cam_from_world[t],
+                [(gray[n], cam_from_world[n]) for n in near], options)
+            take = (cost <= options.max_cost) & ~dynamic_masks[t] & np.isfinite(depths[t])
+            if take.any():
+                match_px = options.match_px
+                if points is not None and len(points[t][1]):
+                    match_px = _match_px(refined, take, parallax, *points[t],
+                                         default=options.match_px)
+                w_match = np.ones(int(take.sum()))
+                if prior_sigma is not None:
+                    sigma_p = prior_sigma(t)[take]
+                    sigma_m = match_px / np.maximum(parallax[take], 1e-6)
+                    w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
+                prior = depths[t][take].astype(np.float64)
+                out[t][take] = np.exp((1 - w_match) * np.log(prior)
+                                      + w_match * np.log(refined[take]))
+                weight[t] = float(np.mean(w_match))
+        if progress is not None:
+            progress(1)
+    return out, weight

@@ -1,0 +1,109 @@
+"""Local plane sweep: a textured plane seen by sideways-moving cameras gets its depth back
+from a prior 15 % off; masked, unaligned and textureless pixels are left alone."""
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.photometric_depth import (
+    PhotometricOptions,
+    neighbour_frames,
+    refine_depth_photometric,
+)
+
+H, W, F, Z = 60, 80, 70.0, 5.0
+
+
+def _scene(num_frames: int = 5, baseline: float = 0.6, textured: bool = True):
+    """Frames [T, H, W, 3] of a fronto-parallel plane at z = Z, cameras stepping along x;
+    K [3, 3]; world_from_cam [T, 4, 4]."""
+    rng = np.random.default_rng(0)
+    # blurred to about 1.4 image pixels: a sharper texture aliases at this sampling
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (400, 400)).astype(np.float32), (0, 0), 4.0)
+    if not textured:
+        texture[:] = 128.0
+    K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
+    frames, poses = [], []
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    for t in range(num_frames):
+        cx = baseline * (t - num_frames // 2)
+        pose = np.eye(4)
+        pose[0, 3] = cx
+        world_x = (xs - K[0, 2]) * Z / F + cx  # the plane point each pixel sees
+        world_y = (ys - K[1, 2]) * Z / F
+        # 40 texture pixels per world unit, texture centred on the origin
+        img = cv2.remap(texture, (world_x * 40 + 200).astype(np.float32),
+                        (world_y * 40 + 200).astype(np.float32), cv2.INTER_LINEAR)
+        frames.append(np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2))
+        poses.append(pose)
+    return np.stack(frames), K, np.stack(poses)
+
+
+OPTIONS = PhotometricOptions(offsets=(-2, -1, 1, 2), search_rel=0.3, window_px=7)
+
+
+def test_a_wrong_prior_depth_is_pulled_onto_the_plane():
+    frames, K, poses = _scene()
+    prior = np.full((5, H, W), Z * 1.15, np.float32)
+    masks = np.zeros((5, H, W), bool)
+    out, weight = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    mid = out[2, 8:-8, 8:-8]
+    assert weight[2] == 1.0  # no SfM points given: matched pixels are replaced
+    assert np.median(np.abs(mid / Z - 1)) < 0.01
+    assert np.mean(np.abs(mid / Z - 1) < 0.03) > 0.8
+
+
+def test_masked_unaligned_and_textureless_pixels_keep_their_depth():
+    frames, K, poses = _scene()
+    prior = np.full((5, H, W), Z * 1.15, np.float32)
+    prior[4] = np.nan  # an unaligned frame: not refined, not a neighbour
+    masks = np.zeros((5, H, W), bool)
+    masks[2, :, :20] = True
+    out, weight = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    np.testing.assert_array_equal(out[2, :, :20], prior[2, :, :20])
+    assert np.isnan(out[4]).all() and weight[4] == 0
+    flat, K, poses = _scene(textured=False)
+    out, weight = refine_depth_photometric(flat, prior, K, poses, np.zeros_like(masks),
+                                           OPTIONS)
+    assert weight.max() == 0
+    np.testing.assert_array_equal(out, prior)
+    # too little parallax to measure depth (cameras 0.05 apart: 0.7 px per unit log depth)
+    close, K, poses = _scene(baseline=0.05)
+    out, weight = refine_depth_photometric(close, prior, K, poses, np.zeros_like(masks),
+                                           OPTIONS)
+    np.testing.assert_array_equal(out[:4], prior[:4])
+
+
+def test_the_prior_is_kept_where_it_beats_the_match_at_the_sfm_points():
+    frames, K, poses = _scene()
+    truth = np.full((5, H, W), Z, np.float32)
+    ys, xs = np.mgrid[10:H - 10:6, 10:W - 10:6]
+    xy = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    points = [(xy, np.full(len(xy), Z))] * 5
+    masks = np.zeros((5, H, W), bool)
+    # an exact prior that knows it is exact: the matches (~0.2 % off) barely move it
+    out, weight = refine_depth_photometric(frames, truth, K, poses, masks, OPTIONS,
+                                           points=points,
+                                           prior_sigma=lambda t: np.full((H, W), 1e-4))
+    assert weight[2] < 0.05
+    assert np.median(np.abs(out[2] / Z - 1)) < 1e-3
+    # a prior 15 % off that knows it: the matches take over
+    bad = truth * 1.15
+    out, weight = refine_depth_photometric(frames, bad, K, poses, masks, OPTIONS,
+                                           points=points,
+                                           prior_sigma=lambda t: np.full((H, W), 0.14))
+    assert weight[2] > 0.95
+    assert np.median(np.abs(out[2, 8:-8, 8:-8] / Z - 1)) < 0.01
+
+
+def test_neighbours_and_bad_input():
+    usable = np.array([True, True, False, True, True])
+    assert neighbour_frames(1, usable, (-2, -1, 1, 2)) == [0, 3]
+    frames, K, poses = _scene()
+    with pytest.raises(ValueError, match="must agree"):
+        refine_depth_photometric(frames, np.ones((4, H, W)), K, poses,
+                                 np.zeros((5, H, W), bool))
+    with pytest.raises(ValueError, match="offsets"):
+        PhotometricOptions(offsets=(0, 1))
+    with pytest.raises(ValueError, match="odd"):
+        PhotometricOptions(window_px=4)
