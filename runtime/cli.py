@@ -140,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="do not test whether the camera is still (by default, when the "
                              "background does not move at all, every track that moves is "
                              "dynamic)")
+    parser.add_argument("--fast-fusion", action="store_true",
+                        help="fuse the aligned depth as it is: no plane sweep against "
+                             "neighbour frames (about 0.2-0.4 s a frame less; a less "
+                             "accurate cloud)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
     parser.add_argument("--save-depth", action="store_true",
@@ -156,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(message)s")
     from .depth import DepthModelError
+    from .fusion import FusionOptions
     from .pipeline import Pipeline, PipelineOptions
     from .sessions import ModelsMissingError
     from .video import InputError
@@ -178,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
             intrinsics=_parse_intrinsics(args.intrinsics) if args.intrinsics else None,
             resize_long_side=args.resize,
             **({"static_camera_test": None} if args.no_still_test else {}),
-            **({"refine": None} if args.no_refine else {}))
+            **({"refine": None} if args.no_refine else {}),
+            **({"fusion": FusionOptions(photometric=None)} if args.fast_fusion else {}))
         if args.demo:
             return _run_demo(args, options)
         if args.input is None:
