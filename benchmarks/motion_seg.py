@@ -223,8 +223,10 @@ def _grid_queries(mask: np.ndarray, n_grid: tuple[int, int], n_inside: int,
 
 
 def _real_tracks(name: str, frames: np.ndarray, queries: np.ndarray, threads: int) -> dict:
-    """Tracker outputs on a real clip (cached under CACHE)."""
-    path = CACHE / f"{name}_{len(frames)}f_{len(queries)}q.npz"
+    """Tracker outputs on a real clip (cached under CACHE, per checkpoint)."""
+    from models.predictor import checkpoint_tag
+
+    path = CACHE / f"{name}_{len(frames)}f_{len(queries)}q_{checkpoint_tag()}.npz"
     if path.exists():
         with np.load(path) as data:
             return {k: data[k] for k in data.files}

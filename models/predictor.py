@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -13,11 +14,17 @@ from runtime.windows import TrackResult, track_video
 
 from .tracker import DatapTracker, TrackerConfig
 
-__all__ = ["DEFAULT_CHECKPOINT", "TorchBackend", "load_tracker", "save_tracker", "predict_tracks"]
+__all__ = ["DEFAULT_CHECKPOINT", "TorchBackend", "load_tracker", "save_tracker", "predict_tracks",
+           "checkpoint_tag"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "datap_tracker.pt"
+
+
+def checkpoint_tag(path: str | Path = DEFAULT_CHECKPOINT) -> str:
+    """A short content hash of a checkpoint file, for cache names that must change with it."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:10]
 
 
 def save_tracker(model: DatapTracker, path: str | Path, **extra) -> None:

@@ -61,33 +61,44 @@ def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
     lo, hi = float(logd[valid].min()), float(logd[valid].max())
     # bins one depth_sigma apart: the blur along bins below is then a [1, 2, 1]-ish kernel
     num_bins = max(int(np.ceil((hi - lo) / depth_sigma)) + 1, 2)
+    # the grid is coarse in the image too (cells of about sigma / 2): blurring a full-
+    # resolution slice per bin took 60 ms a frame at 320x240
+    cell = max(int(sigma_px // 2), 1)
+    hc, wc = h // cell + 2, w // cell + 2
+    sigma_c = sigma_px / cell
     xi = np.clip(np.round(xy[:, 0]).astype(np.int64), 0, w - 1)
     yi = np.clip(np.round(xy[:, 1]).astype(np.int64), 0, h - 1)
-    sample_logd = logd[yi, xi]
-    pos = np.clip((sample_logd - lo) / depth_sigma, 0, num_bins - 1)
+    pos = np.clip((logd[yi, xi] - lo) / depth_sigma, 0, num_bins - 1)
     b0 = np.minimum(np.floor(pos).astype(np.int64), num_bins - 2)
     frac = pos - b0
-    num = np.zeros((num_bins, h, w), np.float32)
-    den = np.zeros((num_bins, h, w), np.float32)
+    xc, yc = np.round(xi / cell).astype(np.int64), np.round(yi / cell).astype(np.int64)
+    num = np.zeros((num_bins, hc, wc), np.float32)
+    den = np.zeros((num_bins, hc, wc), np.float32)
     for b, wb in ((b0, 1.0 - frac), (b0 + 1, frac)):
-        np.add.at(num, (b, yi, xi), wb * log_ratio)
-        np.add.at(den, (b, yi, xi), wb)
+        np.add.at(num, (b, yc, xc), wb * log_ratio)
+        np.add.at(den, (b, yc, xc), wb)
     # the kernel's peak value, so that prior_points is in units of "points right here"
-    peak = 1.0 / (2 * np.pi * sigma_px ** 2)
-    ksize = int(2 * np.ceil(3 * sigma_px) + 1)
+    peak = 1.0 / (2 * np.pi * sigma_c ** 2)
+    ksize = int(2 * np.ceil(3 * sigma_c) + 1)
     for grid in (num, den):
         for b in range(num_bins):
-            grid[b] = cv2.GaussianBlur(grid[b], (ksize, ksize), sigma_px,
+            grid[b] = cv2.GaussianBlur(grid[b], (ksize, ksize), sigma_c,
                                        borderType=cv2.BORDER_CONSTANT)
         # Gaussian of one bin along log depth (bins are depth_sigma apart)
         padded = np.pad(grid, ((1, 1), (0, 0), (0, 0)))
         grid[:] = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
+    # slice: linear in the image (remap at x / cell, y / cell), linear between two bins
     pix = np.clip((logd - lo) / depth_sigma, 0, num_bins - 1)
     p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
-    pf = pix - p0
-    rows, cols = np.indices((h, w))
-    num_s = (1 - pf) * num[p0, rows, cols] + pf * num[p0 + 1, rows, cols]
-    den_s = (1 - pf) * den[p0, rows, cols] + pf * den[p0 + 1, rows, cols]
+    pf = (pix - p0).astype(np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    map_x, map_y = xs / cell, ys / cell
+    num_s = np.zeros((h, w), np.float32)
+    den_s = np.zeros((h, w), np.float32)
+    for b in np.unique(np.concatenate([p0[valid], p0[valid] + 1])):
+        weight = np.where(p0 == b, 1 - pf, 0) + np.where(p0 + 1 == b, pf, 0)
+        num_s += weight * cv2.remap(num[b], map_x, map_y, cv2.INTER_LINEAR)
+        den_s += weight * cv2.remap(den[b], map_x, map_y, cv2.INTER_LINEAR)
     prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
     out[:] = num_s / (den_s + prior)
     confidence = np.asarray(den_s / (den_s + prior), np.float64)
