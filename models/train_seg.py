@@ -404,8 +404,12 @@ def tracker_outputs(clip_path: str | Path, num_queries: int = 256,
                     threads: int = 1) -> dict[str, np.ndarray]:
     """The frozen tracker's output on a cached clip, cached as npz: a random subset of
     num_queries ground-truth queries; keys: index [n] (into the clip's tracks), tracks
-    [n, T, 2], visible [n, T], dynamic_prob [n], dynamic_gt [n]."""
-    cache = Path(cache_dir) / f"{Path(clip_path).stem}_q{num_queries}_s{seed}.npz"
+    [n, T, 2], visible [n, T], dynamic_prob [n], dynamic_gt [n]. The cache name carries
+    the committed checkpoint's hash: a new tracker gets new outputs."""
+    from .predictor import checkpoint_tag
+
+    cache = (Path(cache_dir)
+             / f"{Path(clip_path).stem}_q{num_queries}_s{seed}_{checkpoint_tag()}.npz")
     if cache.exists():
         with np.load(cache) as data:
             return {k: data[k] for k in data.files}
