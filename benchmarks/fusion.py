@@ -142,7 +142,9 @@ def reconstruct_cached(clip, seed: int, cache: Path) -> dict:
         out = dict(status=np.array("failed"))
     out["seconds"] = np.float64(time.perf_counter() - start)
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **out)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # atomic: runs may share it
+    np.savez_compressed(tmp, **out)
+    tmp.replace(path)
     return out
 
 
@@ -365,6 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clips", type=int, default=8,
                         help="clips with a usable metric SfM result to evaluate")
     parser.add_argument("--max-seeds", type=int, default=40, help="eval seeds to try at most")
+    parser.add_argument("--seed-start", type=int, default=None,
+                        help="use the seeds from here on instead of the evaluation seeds "
+                             "(e.g. 400: training-range seeds the networks never saw, to "
+                             "choose settings without looking at the evaluation clips)")
     parser.add_argument("--depth", default="gt_affine,gt_distorted,auto",
                         help=f"comma list of {DEPTH_SOURCES} ('auto': builtin when listed)")
     parser.add_argument("--voxel-frac", type=float, default=FusionOptions.voxel_frac)
@@ -383,6 +389,9 @@ def main(argv: list[str] | None = None) -> int:
                         default=CorrectionOptions.depth_sigma)
     parser.add_argument("--correction-prior", type=float,
                         default=CorrectionOptions.prior_points)
+    parser.add_argument("--static-method", default=FusionOptions.static_method,
+                        choices=("tsdf", "voxels"))
+    parser.add_argument("--min-views", type=int, default=FusionOptions.min_views)
     parser.add_argument("--no-photometric", action="store_true",
                         help="no plane-sweep refinement of the aligned depth")
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
@@ -415,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
                                     prior_points=args.correction_prior)
                                 if args.correction_sigma > 0 else None,
                                 photometric=None if args.no_photometric
-                                else PhotometricOptions())
+                                else PhotometricOptions(),
+                                static_method=args.static_method, min_views=args.min_views)
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")
@@ -437,7 +447,9 @@ def main(argv: list[str] | None = None) -> int:
         rows: dict[str, list[dict]] = {s: [] for s in sources}
         skipped = []
         rendered = False
-        for seed in synth.eval_seeds(args.max_seeds):
+        seeds = (synth.eval_seeds(args.max_seeds) if args.seed_start is None
+                 else range(args.seed_start, args.seed_start + args.max_seeds))
+        for seed in seeds:
             if min(sum(not x["sfm_failed"] for x in r) for r in rows.values()) >= args.clips:
                 break  # enough clips with a usable SfM result
             clip = synth.generate_clip(seed, num_frames=NUM_FRAMES, image_size=IMAGE_SIZE,

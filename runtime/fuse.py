@@ -80,9 +80,14 @@ def _parser() -> argparse.ArgumentParser:
                                 description="Fuse a saved datap run again with other settings.")
     p.add_argument("output_dir", type=Path, help="a datap-run output folder (--save-depth)")
     p.add_argument("--voxel-frac", type=float, default=d.voxel_frac,
-                   help="TSDF voxel size as a fraction of the median depth")
+                   help="voxel size (TSDF or voxel means) as a fraction of the median depth")
     p.add_argument("--trunc-voxels", type=float, default=d.trunc_voxels,
                    help="TSDF truncation in voxels")
+    p.add_argument("--static-method", default=d.static_method, choices=("tsdf", "voxels"),
+                   help="static cloud: Open3D TSDF, or voxel means of the back-projected "
+                        "depth seen by at least --min-views frames")
+    p.add_argument("--min-views", type=int, default=d.min_views,
+                   help="voxels: frames a voxel needs")
     p.add_argument("--max-depth-frac", type=float, default=d.max_depth_frac,
                    help="ignore depth beyond this x the median depth")
     p.add_argument("--max-align-residual", type=float, default=d.max_align_residual,
@@ -121,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         if not out_dir.is_dir():
             raise ValueError(f"{out_dir}: no such output folder")
         options = FusionOptions(voxel_frac=args.voxel_frac, trunc_voxels=args.trunc_voxels,
+                                static_method=args.static_method, min_views=args.min_views,
                                 max_depth_frac=args.max_depth_frac,
                                 max_align_residual=args.max_align_residual,
                                 edge_rel=args.edge_rel,

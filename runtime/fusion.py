@@ -21,11 +21,12 @@ if TYPE_CHECKING:
     import open3d as o3d
 
 __all__ = ["FusionOptions", "align_depth_scale_shift", "backproject", "depth_edges",
-           "median_depth",
-           "fuse_static", "clean_cloud", "dynamic_points", "write_ply", "read_ply"]
+           "median_depth", "fuse_static", "fuse_static_points", "clean_cloud",
+           "dynamic_points", "write_ply", "read_ply"]
 
 Progress = Callable[[int], None]  # called with the number of frames just done
 TSDF_BLOCK_RESOLUTION = 8  # voxels per block side (16: about as fast, a little more memory)
+STATIC_METHODS = ("tsdf", "voxels")
 TSDF_MIN_WEIGHT = 1.0  # surface voxels seen by at least one frame, as the legacy volume
 
 
@@ -34,8 +35,9 @@ class FusionOptions:
     """Fusion settings; lengths are fractions of the median scene depth so that they
     work in whatever units the SfM reconstruction has."""
 
-    voxel_frac: float = 0.01  # TSDF voxel size / median depth (benchmarks/fusion.py)
-    trunc_voxels: float = 8.0  # TSDF truncation, in voxels (8 % of the median depth)
+    voxel_frac: float = 0.007  # voxel size / median depth (benchmarks/fusion.py; the TSDF
+    #   was tuned at 0.01)
+    trunc_voxels: float = 8.0  # TSDF truncation, in voxels
     max_depth_frac: float = 4.0  # ignore depth beyond this x median depth
     max_align_residual: float = 0.2  # frames whose aligned depth misses their static SfM
     #   points by more than this (median relative error) are not fused: a depth map that
@@ -52,6 +54,10 @@ class FusionOptions:
     mask_depth_rel: float = 0.2  # dynamic masks follow depth edges: this relative depth
     #                              difference counts as one mask radius; 0: image only
     dynamic: bool = True  # add the per-frame points of the dynamic regions
+    static_method: str = "voxels"  # "voxels" (`fuse_static_points`) or "tsdf" (Open3D's
+    #   TSDF; with the built-in depth 5.7 % accuracy / 38 % completeness on 8 training-range
+    #   clips against 3.0 % / 51 % for voxels, with GT-like depth 0.60 % / 98 % vs 0.69 / 88)
+    min_views: int = 2  # "voxels": frames a voxel needs
     correction: CorrectionOptions | None = CorrectionOptions()  # aligned depth corrected
     #   towards the static SfM points between them (runtime/depth_correction.py); None:
     #   one scale and shift per frame only
@@ -75,6 +81,11 @@ class FusionOptions:
             raise ValueError("edge_rel, mask_depth_rel and max_align_residual must be >= 0 "
                              f"(0 = off), got {self.edge_rel}, {self.mask_depth_rel} and "
                              f"{self.max_align_residual}")
+        if self.static_method not in STATIC_METHODS:
+            raise ValueError(f"static_method must be one of {STATIC_METHODS}, got "
+                             f"{self.static_method!r}")
+        if self.min_views < 1:
+            raise ValueError(f"min_views must be at least 1, got {self.min_views}")
         if self.mask_radius_px is not None and not self.mask_radius_px > 0:
             raise ValueError(f"mask_radius_px must be positive, got {self.mask_radius_px}")
 
@@ -238,6 +249,69 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
     if not points:
         return np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(points), np.concatenate(colors)
+
+
+def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray,
+                       K: np.ndarray, world_from_cam: np.ndarray,
+                       options: FusionOptions = FusionOptions(),
+                       progress: Progress | None = None, median: float | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-grid integration of the static depth: points [M, 3], colours [M, 3] in [0, 1].
+
+    Every kept pixel (as in `fuse_static`) is back-projected; each voxel of
+    options.voxel_frac x median depth becomes the mean of its points and colours, kept when
+    at least options.min_views frames put a point in it (one frame's stray depth does not
+    make a surface). Unlike a TSDF, two frames that disagree by more than the truncation do
+    not cancel each other's surface; their points land in different voxels and the
+    multi-view count decides. Hand-written on numpy because Open3D's voxel_down_sample
+    cannot count the frames behind a voxel. Memory: one frame's points at a time plus one
+    row per occupied voxel and frame of the current chunk (options.chunk_frames).
+    """
+    t = depths.shape[0]
+    median = median_depth(depths) if median is None else median
+    if not np.isfinite(median):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    voxel = options.voxel_frac * median
+    depth_max = options.max_depth_frac * median
+    # per occupied voxel: integer key [3], point sum [3], colour sum [3], points, frames;
+    # folded into one row per voxel every chunk_frames frames so memory follows the scene's
+    # surface, not the clip's length
+    rows: list[np.ndarray] = []
+    keys: list[np.ndarray] = []
+    chunk = options.chunk_frames or t
+    for i in range(t):
+        if progress is not None:
+            progress(1)
+        if np.all(np.isfinite(world_from_cam[i])):
+            keep = static_masks[i] & (depths[i] > 0) & (depths[i] < depth_max)
+            if options.edge_rel > 0:
+                keep &= ~depth_edges(depths[i], options.edge_rel)
+            if keep.any():
+                pts, pix = backproject(depths[i], K, world_from_cam[i], keep)
+                rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
+                values = np.column_stack([pts, rgb, np.ones(len(pts))])
+                k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64), values)
+                keys.append(k)
+                rows.append(np.column_stack([v, np.ones(len(k))]))  # one frame per voxel
+        if len(keys) > 1 and ((i + 1) % chunk == 0 or i == t - 1):
+            k, v = _voxel_sums(np.concatenate(keys), np.concatenate(rows))
+            keys, rows = [k], [v]
+    if not keys:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    v = rows[0]
+    ok = v[:, 7] >= options.min_views
+    count = v[ok, 6:7]
+    return v[ok, 0:3] / count, np.clip(v[ok, 3:6] / count, 0.0, 1.0)
+
+
+def _voxel_sums(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of values [M, C] summed per distinct integer key [M, 3]: (keys [V, 3], sums
+    [V, C])."""
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    sums = np.stack([np.bincount(inverse, values[:, j], minlength=len(unique))
+                     for j in range(values.shape[1])], axis=1)
+    return unique, sums
 
 
 def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,

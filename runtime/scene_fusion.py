@@ -35,6 +35,7 @@ from .fusion import (
     clean_cloud,
     dynamic_points,
     fuse_static,
+    fuse_static_points,
     median_depth,
 )
 from .photometric_depth import refine_depth_photometric
@@ -210,7 +211,8 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     # NaN depth is skipped per frame inside: no whole-clip masks or copies here (1,000
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
     median = median_depth(aligned_depths)
-    static_pts, static_col = fuse_static(frames, aligned_depths, ~dyn_masks, K,
+    fuse = fuse_static_points if options.static_method == "voxels" else fuse_static
+    static_pts, static_col = fuse(frames, aligned_depths, ~dyn_masks, K,
                                          world_from_cam, options, progress, median=median)
     if len(static_pts) and np.isfinite(median):
         static_pts, static_col = clean_cloud(static_pts, static_col,

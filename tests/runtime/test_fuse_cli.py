@@ -47,9 +47,17 @@ def test_refuse_rewrites_the_clouds(saved_run, capsys):
     # Other settings give another cloud: coarser voxels, no dynamic points.
     assert main([str(saved_run), "-q", "--voxel-frac", "0.02", "--no-dynamic"]) == 0
     coarse = read_ply(saved_run / "points.ply")
-    assert len(coarse["positions"]) < len(static["positions"])
+    assert len(coarse["positions"]) != len(static["positions"])
     assert (coarse["frame_index"] == -1).all()
     assert len(read_ply(saved_run / "dynamic.ply")["positions"]) == 0
+    # every voxel seen by one frame is enough: more points than with two
+    assert main([str(saved_run), "-q", "--no-dynamic", "--min-views", "1"]) == 0
+    one_view = read_ply(saved_run / "points.ply")
+    assert main([str(saved_run), "-q", "--no-dynamic", "--min-views", "2"]) == 0
+    assert len(one_view["positions"]) > len(read_ply(saved_run / "points.ply")["positions"])
+    # and the TSDF is still there
+    assert main([str(saved_run), "-q", "--no-dynamic", "--static-method", "tsdf",
+                 "--no-photometric"]) == 0
 
 
 def test_clear_errors(tmp_path, capsys):

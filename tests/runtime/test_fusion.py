@@ -11,6 +11,7 @@ from runtime.fusion import (
     depth_edges,
     dynamic_points,
     fuse_static,
+    fuse_static_points,
     read_ply,
     write_ply,
 )
@@ -129,7 +130,39 @@ def test_depth_edges_mark_both_sides_of_a_jump_only():
     assert not depth_edges(ramp, 0.1).any() and depth_edges(ramp, 0.01).any()
 
 
+def test_voxel_fusion_lies_on_the_surface_and_needs_two_views(clip):
+    static = ~clip.masks
+    median_depth = float(np.median(clip.depth))
+    points, colors = fuse_static_points(clip.frames, clip.depth, static, clip.K,
+                                        clip.world_from_cam, FusionOptions(min_views=2))
+    assert len(points) > 2000 and colors.shape == points.shape
+    assert colors.min() >= 0 and colors.max() <= 1
+    distance, _ = cKDTree(_gt_surface(clip, static=True)).query(points)
+    assert np.median(distance) < 0.005 * median_depth  # voxel means of exact depth
+    # a stray surface in one frame only (frame 3 pushed 30 % back) leaves no voxels
+    stray = clip.depth.copy()
+    stray[3] *= 1.3
+    far, _ = cKDTree(_gt_surface(clip, static=True)).query(
+        fuse_static_points(clip.frames, stray, static, clip.K, clip.world_from_cam,
+                           FusionOptions(min_views=2))[0])
+    assert np.mean(far > 0.05 * median_depth) < 0.01
+    one_view, _ = fuse_static_points(clip.frames, stray, static, clip.K, clip.world_from_cam,
+                                     FusionOptions(min_views=1))
+    assert len(one_view) > len(points)
+    # folding the per-frame rows every 3 frames changes nothing but memory
+    chunked, _ = fuse_static_points(clip.frames, clip.depth, static, clip.K,
+                                    clip.world_from_cam, FusionOptions(chunk_frames=3))
+    np.testing.assert_allclose(np.sort(chunked, axis=0), np.sort(points, axis=0), atol=1e-9)
+    nothing = fuse_static_points(clip.frames[:1], clip.depth[:1], static[:1], clip.K,
+                                 clip.world_from_cam[:1], FusionOptions(min_views=2))[0]
+    assert len(nothing) == 0
+
+
 def test_fusion_options_are_checked():
+    with pytest.raises(ValueError, match="static_method"):
+        FusionOptions(static_method="mesh")
+    with pytest.raises(ValueError, match="min_views"):
+        FusionOptions(min_views=0)
     with pytest.raises(ValueError, match="voxel_frac"):
         FusionOptions(voxel_frac=0)
     with pytest.raises(ValueError, match="edge_rel"):
