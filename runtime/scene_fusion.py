@@ -212,8 +212,8 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
     median = median_depth(aligned_depths)
     fuse = fuse_static_points if options.static_method == "voxels" else fuse_static
-    static_pts, static_col = fuse(frames, aligned_depths, ~dyn_masks, K,
-                                         world_from_cam, options, progress, median=median)
+    static_pts, static_col = fuse(frames, aligned_depths, ~dyn_masks, K, world_from_cam,
+                                  options, progress, median=median)
     if len(static_pts) and np.isfinite(median):
         static_pts, static_col = clean_cloud(static_pts, static_col,
                                              options.voxel_frac * median, options)
