@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 __all__ = ["CorrectionOptions", "correction_field", "correct_depth",
-           "correct_depth_with_confidence"]
+           "correct_depth_with_confidence", "sample_nearest"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,19 @@ class CorrectionOptions:
         for name in ("sigma_spacings", "depth_sigma", "prior_points", "max_abs_log"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+def sample_nearest(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """image [h, w] at pixels xy [M, 2] (nearest pixel; NaN off the image or where xy is not
+    finite)."""
+    h, w = image.shape
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    finite = np.isfinite(xy).all(1)
+    xi, yi = np.round(np.where(finite[:, None], xy, -1.0)).astype(np.int64).T
+    inside = finite & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    out = np.full(len(xy), np.nan)
+    out[inside] = image[yi[inside], xi[inside]]
+    return out
 
 
 def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
@@ -127,14 +140,9 @@ def correct_depth_with_confidence(depth: np.ndarray, xy: np.ndarray, z: np.ndarr
     z = np.asarray(z, np.float64).reshape(-1)
     if len(xy) != len(z):
         raise ValueError(f"xy [M, 2] and z [M] disagree: {xy.shape} and {z.shape}")
-    finite = np.isfinite(xy).all(1)
-    xi, yi = (np.round(np.where(finite[:, None], xy, -1.0)).astype(np.int64).T)
-    inside = finite & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    d = np.full(len(z), np.nan)
-    d[inside] = depth[yi[inside], xi[inside]]
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.log(z / d)
-    use = inside & np.isfinite(r) & (np.abs(r) <= options.max_abs_log)
+        r = np.log(z / sample_nearest(depth, xy))
+    use = np.isfinite(r) & (np.abs(r) <= options.max_abs_log)
     if not use.any():
         return depth.copy(), np.zeros((h, w))
     sigma_px = options.sigma_spacings * max(float(np.sqrt(h * w / use.sum())), 1.0)

@@ -192,6 +192,18 @@ def depth_edges(depth: np.ndarray, rel_threshold: float) -> np.ndarray:
     return jump & np.isfinite(d)
 
 
+def _fusable(depth: np.ndarray, static_mask: np.ndarray, world_from_cam: np.ndarray,
+             depth_max: float, options: FusionOptions) -> np.ndarray | None:
+    """Pixels [h, w] of one frame that go into the static cloud: static, with a depth in
+    (0, depth_max) (NaN: no), off depth edges; None when the frame is not registered."""
+    if not np.all(np.isfinite(world_from_cam)):
+        return None
+    keep = static_mask & (depth > 0) & (depth < depth_max)
+    if options.edge_rel > 0:
+        keep &= ~depth_edges(depth, options.edge_rel)
+    return keep
+
+
 def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray,
                 K: np.ndarray, world_from_cam: np.ndarray,
                 options: FusionOptions = FusionOptions(),
@@ -224,11 +236,7 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
             progress(1)
         if grid is None:
             grid = _new_grid(voxel)
-        keep = None
-        if np.all(np.isfinite(world_from_cam[i])):
-            keep = static_masks[i] & (depths[i] > 0) & (depths[i] < depth_max)  # NaN: no
-            if options.edge_rel > 0:
-                keep &= ~depth_edges(depths[i], options.edge_rel)
+        keep = _fusable(depths[i], static_masks[i], world_from_cam[i], depth_max, options)
         if keep is not None and keep.any():  # the grid refuses a frame touching no block
             depth = o3d.t.geometry.Image(o3c.Tensor(np.where(keep, depths[i], 0.0)
                                                     .astype(np.float32)))
@@ -282,17 +290,14 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
     for i in range(t):
         if progress is not None:
             progress(1)
-        if np.all(np.isfinite(world_from_cam[i])):
-            keep = static_masks[i] & (depths[i] > 0) & (depths[i] < depth_max)
-            if options.edge_rel > 0:
-                keep &= ~depth_edges(depths[i], options.edge_rel)
-            if keep.any():
-                pts, pix = backproject(depths[i], K, world_from_cam[i], keep)
-                rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
-                values = np.column_stack([pts, rgb, np.ones(len(pts))])
-                k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64), values)
-                keys.append(k)
-                rows.append(np.column_stack([v, np.ones(len(k))]))  # one frame per voxel
+        keep = _fusable(depths[i], static_masks[i], world_from_cam[i], depth_max, options)
+        if keep is not None and keep.any():
+            pts, pix = backproject(depths[i], K, world_from_cam[i], keep)
+            rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
+            values = np.column_stack([pts, rgb, np.ones(len(pts))])
+            k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64), values)
+            keys.append(k)
+            rows.append(np.column_stack([v, np.ones(len(k))]))  # one frame per voxel
         if len(keys) > 1 and ((i + 1) % chunk == 0 or i == t - 1):
             k, v = _voxel_sums(np.concatenate(keys), np.concatenate(rows))
             keys, rows = [k], [v]

@@ -6,9 +6,10 @@ pixel's depth is searched in a narrow band around its aligned depth (a local pla
 the whole depth map scaled by one factor per hypothesis, so the network's slant within a
 matching window is kept): for every hypothesis the frame is warped into a few neighbour
 frames and compared by zero-mean normalised cross-correlation over a small window; the
-best factor (with a parabola through its neighbours for sub-step precision) replaces the
-depth where the match is confident, elsewhere the aligned depth stays. Dynamic pixels
-are left alone (the neighbours see the mover elsewhere).
+best factor (with a parabola through its neighbours for sub-step precision) is blended
+with the aligned depth where the match is confident, each weighted by its uncertainty
+(see `refine_depth_photometric`); elsewhere the aligned depth stays. Dynamic pixels are
+left alone (the neighbours see the mover elsewhere).
 
 Hand-written on OpenCV's remap and box filter rather than an MVS library: the ones on
 PyPI (COLMAP's patch-match via pycolmap) need CUDA, and Open3D has no stereo.
@@ -24,6 +25,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from .depth_correction import sample_nearest
 
 MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
 
@@ -144,8 +147,9 @@ def _sweep(cost_of, depth: np.ndarray, log_factors: np.ndarray, centre: np.ndarr
 def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
                       cam_from_world: np.ndarray, neighbours: list[tuple[np.ndarray,
                                                                         np.ndarray]],
-                      options: PhotometricOptions) -> tuple[np.ndarray, np.ndarray]:
-    """Best depth per pixel of one frame and its cost, coarse to fine.
+                      options: PhotometricOptions
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Best depth per pixel of one frame, its cost and its parallax, coarse to fine.
 
     gray [h, w] float32 grey levels; depth [h, w] aligned depth (NaN: none); K [3, 3];
     cam_from_world [4, 4] of this frame; neighbours: (gray [h, w] float32,
@@ -165,10 +169,10 @@ def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
         # float32: the warps need ~1e-3 px, and the sweep is arithmetic-bound
         views.append((n_gray, (K @ rel[:3, :3] @ rays).astype(np.float32),
                       (K @ rel[:3, 3])[:, None].astype(np.float32)))
-    parallax = _parallax(views, np.where(np.isfinite(depth), depth, 1.0), options)
+    base = np.where(np.isfinite(depth), depth, 1.0)
+    parallax = _parallax(views, base, options)
     mu_r = _box_mean(gray, options.window_px)
     var_r = np.maximum(_box_mean(gray * gray, options.window_px) - mu_r ** 2, 0.0)
-    base = np.where(np.isfinite(depth), depth, 1.0)
 
     def cost_of(d: np.ndarray) -> np.ndarray:
         return _zncc_cost(gray, mu_r, var_r, views, d, options)
@@ -190,13 +194,9 @@ def _match_px(refined: np.ndarray, take: np.ndarray, parallax: np.ndarray,
     """A frame's matching error in pixels: the median of |log(z / matched depth)| x
     parallax at the SfM points xy [M, 2] (z [M]) that fall on matched pixels (take [h, w]);
     `default` when fewer than MIN_ERROR_POINTS do."""
-    h, w = refined.shape
-    xi, yi = np.round(xy[:, 0]).astype(np.int64), np.round(xy[:, 1]).astype(np.int64)
-    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    xi, yi, z = xi[inside], yi[inside], z[inside]
-    on = take[yi, xi]
+    matched = sample_nearest(np.where(take, refined, np.nan), xy)
     with np.errstate(invalid="ignore", divide="ignore"):
-        px = np.abs(np.log(z[on] / refined[yi[on], xi[on]])) * parallax[yi[on], xi[on]]
+        px = np.abs(np.log(z / matched)) * sample_nearest(parallax, xy)
     px = px[np.isfinite(px)]
     return float(np.median(px)) if len(px) >= MIN_ERROR_POINTS else default
 

@@ -27,7 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from .dense_labels import dynamic_mask
-from .depth_correction import CorrectionOptions, correct_depth, correct_depth_with_confidence
+from .depth_correction import (
+    CorrectionOptions,
+    correct_depth,
+    correct_depth_with_confidence,
+    sample_nearest,
+)
 from .fusion import (
     FusionOptions,
     Progress,
@@ -74,16 +79,6 @@ class SceneCloud:
                 np.concatenate([self.static_colors, self.dynamic_colors]), frame)
 
 
-def _sample_nearest(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """depth [h, w] at pixels xy [M, 2] (nearest pixel; NaN outside)."""
-    h, w = depth.shape
-    xi, yi = np.round(xy[:, 0]).astype(np.int64), np.round(xy[:, 1]).astype(np.int64)
-    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    out = np.full(len(xy), np.nan)
-    out[inside] = depth[yi[inside], xi[inside]]
-    return out
-
-
 def frame_points(tracks: np.ndarray, visible: np.ndarray, static_points: np.ndarray,
                  point_ok: np.ndarray, cam_from_world: np.ndarray, t: int
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -106,7 +101,7 @@ def _held_out_error(frame: np.ndarray, xy: np.ndarray, z: np.ndarray,
     if correction is not None:
         frame = correct_depth(frame, xy[0::2], z[0::2], correction)
         xy, z = xy[1::2], z[1::2]
-    d = _sample_nearest(frame, xy)
+    d = sample_nearest(frame, xy)
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.abs(np.log(z / d))
     r = r[np.isfinite(r)]
@@ -153,7 +148,7 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
         xy, z = frame_points(tracks, visible, static_points, point_ok, cam_from_world, t)
         if len(z) < MIN_ALIGN_POINTS:
             continue
-        d = _sample_nearest(depths[t], xy)
+        d = sample_nearest(depths[t], xy)
         ok = np.isfinite(d)
         if ok.sum() < MIN_ALIGN_POINTS:
             continue
@@ -277,6 +272,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
         points = [frame_points(inputs.tracks, inputs.visible, inputs.sfm_points, static_ok,
                                cam_from_world, t) for t in range(len(aligned))]
 
+        # recomputed per frame (one more 15 ms correction) rather than kept from the
+        # alignment: a [T, h, w] confidence would be 0.7 GB at 1,000 frames of 480x360
         def prior_sigma(t: int) -> np.ndarray:
             return aligned_sigma(aligned[t], *points[t], fit[t], options.correction)
 
