@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sfm.parallel import default_workers
+
 from .depth_correction import CorrectionOptions
 from .fusion import FusionOptions, write_ply
 from .photometric_depth import PhotometricOptions
@@ -114,6 +116,8 @@ def _parser() -> argparse.ArgumentParser:
                         "spatial sigma in track spacings (0: scale and shift only)")
     p.add_argument("--no-depth-maps", action="store_true",
                    help="do not rewrite depth/*.npy")
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU cores for the plane sweep (default: all)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -125,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not out_dir.is_dir():
             raise ValueError(f"{out_dir}: no such output folder")
+        if args.threads is not None and args.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {args.threads}")
         options = FusionOptions(voxel_frac=args.voxel_frac, trunc_voxels=args.trunc_voxels,
                                 static_method=args.static_method, min_views=args.min_views,
                                 max_depth_frac=args.max_depth_frac,
@@ -147,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     T = inputs.frames.shape[0]
     with tqdm(total=T * fusion_passes(options), desc="fuse", unit="frame",
               disable=args.quiet, leave=False) as bar:
-        cloud, aligned, fit = fuse_inputs(inputs, options, progress=bar.update)
+        cloud, aligned, fit = fuse_inputs(inputs, options, progress=bar.update,
+                                          workers=args.threads or default_workers())
     aligned_frames = int(np.isfinite(fit[:, 0]).sum())
     write_clouds(out_dir, cloud)
     if not args.no_depth_maps:

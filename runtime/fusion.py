@@ -312,11 +312,37 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
 def _voxel_sums(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows of values [M, C] summed per distinct integer key [M, 3]: (keys [V, 3], sums
     [V, C])."""
-    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    packed = _pack_keys(keys)
+    if packed is None:
+        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    else:
+        packed_unique, inverse = np.unique(packed, return_inverse=True)
+        unique = _unpack_keys(packed_unique)
     inverse = inverse.reshape(-1)
     sums = np.stack([np.bincount(inverse, values[:, j], minlength=len(unique))
                      for j in range(values.shape[1])], axis=1)
     return unique, sums
+
+
+_KEY_BITS = 21  # per axis: +-1,048,576 voxels, far beyond any clip's extent
+
+
+def _pack_keys(keys: np.ndarray) -> np.ndarray | None:
+    """Integer keys [M, 3] as one int64 each [M], None when one is out of range: sorting
+    one int64 is ~10x faster than np.unique(axis=0)'s row sort."""
+    half = 1 << (_KEY_BITS - 1)
+    if len(keys) and (keys.min() < -half or keys.max() >= half):
+        return None
+    shifted = keys + half
+    return (shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2]
+
+
+def _unpack_keys(packed: np.ndarray) -> np.ndarray:
+    """Inverse of `_pack_keys`: keys [M, 3] int64."""
+    mask = (1 << _KEY_BITS) - 1
+    half = 1 << (_KEY_BITS - 1)
+    return np.column_stack([(packed >> (2 * _KEY_BITS)) & mask, (packed >> _KEY_BITS) & mask,
+                            packed & mask]) - half
 
 
 def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,

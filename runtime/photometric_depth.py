@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from sfm.parallel import parallel_map
+
 from .depth_correction import sample_nearest
 
 MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
@@ -50,6 +52,7 @@ class PhotometricOptions:
     #   depth; below it there is no match at all (forward motion near the focus of
     #   expansion, far background); above it the parallax sets the match's uncertainty
     match_px: float = 0.3  # matching error in px, where a frame's SfM points cannot tell
+    coarse_scale: float = 0.5  # the coarse search on frames resized by this (1: full size)
 
     def __post_init__(self) -> None:
         if not self.offsets or 0 in self.offsets:
@@ -61,6 +64,8 @@ class PhotometricOptions:
                              f"{self.window_px}")
         if not (self.search_rel > 0 and self.max_cost > 0 and self.best_of >= 1):
             raise ValueError("search_rel and max_cost must be positive, best_of >= 1")
+        if not 0 < self.coarse_scale <= 1:
+            raise ValueError(f"coarse_scale must be in (0, 1], got {self.coarse_scale}")
 
 
 def neighbour_frames(t: int, usable: np.ndarray, offsets: tuple[int, ...]) -> list[int]:
@@ -81,26 +86,49 @@ def _zncc_cost(gray: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray,
     mean of the best `best_of` views, inf where fewer see the whole window."""
     h, w = depth.shape
     win = options.window_px
-    d = depth.ravel().astype(np.float32)
+    d = depth.ravel().astype(np.float32, copy=False)
+    window = np.ones((win, win), np.uint8)
     # the best_of smallest costs, kept sorted by insertion (np.sort over the view axis
     # took a quarter of the sweep's time)
     best = [np.full((h, w), np.inf, np.float32) for _ in range(options.best_of)]
+    # in-place numpy throughout: the sweep is bound by passes over [h, w] arrays, and
+    # temporaries doubled them
     for n_gray, krr, kt in views:
-        q = krr * d + kt  # [3, hw]: K (R_rel ray d + t_rel)
+        q = krr * d  # [3, hw]: K (R_rel ray d + t_rel)
+        q += kt
+        u, v = q[0], q[1]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = q[0] / q[2], q[1] / q[2]
-        ok = (q[2] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-        map_x = np.where(ok, u, -1).reshape(h, w).astype(np.float32)
-        map_y = np.where(ok, v, -1).reshape(h, w).astype(np.float32)
+            u /= q[2]
+            v /= q[2]
+        ok = q[2] > 0
+        ok &= u >= 0
+        ok &= u <= w - 1
+        ok &= v >= 0
+        ok &= v <= h - 1
+        outside = ~ok
+        np.copyto(u, -1, where=outside)
+        np.copyto(v, -1, where=outside)
         # no NaN borders: OpenCV's box filter keeps running sums that NaN would poison
-        warped = cv2.remap(n_gray, map_x, map_y, cv2.INTER_LINEAR,
+        warped = cv2.remap(n_gray, u.reshape(h, w), v.reshape(h, w), cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        inside = _box_mean(ok.reshape(h, w).astype(np.float32), win)
+        # the whole window warps inside the neighbour: a min filter of the mask
+        inside = cv2.erode(ok.reshape(h, w).view(np.uint8), window,
+                           borderType=cv2.BORDER_REFLECT).view(bool)
         mu_w = _box_mean(warped, win)
-        var_w = np.maximum(_box_mean(warped * warped, win) - mu_w ** 2, 0.0)
-        cov = _box_mean(gray * warped, win) - mu_r * mu_w
-        zncc = cov / np.sqrt(var_r * var_w + 1e-6)
-        c = np.where(inside > 0.999, 1.0 - zncc, np.inf).astype(np.float32)
+        product = warped * warped
+        var_w = _box_mean(product, win)
+        np.multiply(gray, warped, out=product)
+        zncc = _box_mean(product, win)
+        var_w -= mu_w * mu_w
+        np.maximum(var_w, 0.0, out=var_w)
+        mu_w *= mu_r
+        zncc -= mu_w  # the covariance
+        var_w *= var_r
+        var_w += 1e-6
+        np.sqrt(var_w, out=var_w)
+        zncc /= var_w
+        c = np.subtract(1.0, zncc, out=zncc)
+        np.copyto(c, np.inf, where=~inside)
         for j in range(options.best_of):
             best[j], c = np.minimum(best[j], c), np.maximum(best[j], c)
     return sum(best) / options.best_of
@@ -160,6 +188,42 @@ def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
     and the parallax [h, w] (px of image motion per unit of log depth, see `_parallax`).
     """
     h, w = depth.shape
+    base = np.where(np.isfinite(depth), depth, 1.0)
+    cost_of, views, var_r = _cost_function(gray, K, cam_from_world, neighbours, options)
+    parallax = _parallax(views, base, options)
+    coarse = np.linspace(-options.search_rel, options.search_rel, options.num_hypotheses)
+    step = coarse[1] - coarse[0]
+    if options.coarse_scale < 1.0:
+        # the coarse search on smaller frames (a quarter of the pixels at 0.5), its best
+        # factor brought back to full size for the fine search
+        size = (max(round(w * options.coarse_scale), 8), max(round(h * options.coarse_scale), 8))
+        small = [(_resized(n_gray, size), n_cam) for n_gray, n_cam in neighbours]
+        small_cost, _, _ = _cost_function(_resized(gray, size), _scaled_K(K, (w, h), size),
+                                          cam_from_world, small, options)
+        small_f, _, _, small_inner = _sweep(small_cost, _resized(base, size), coarse,
+                                            np.zeros(size[::-1]))
+        log_f = cv2.resize(small_f.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        inner = cv2.resize(small_inner.view(np.uint8), (w, h),
+                           interpolation=cv2.INTER_NEAREST).view(bool)
+    else:
+        log_f, _, _, inner = _sweep(cost_of, base, coarse, np.zeros((h, w)))
+    fine = np.linspace(-step, step, options.num_fine)
+    log_f, c0, offset, _ = _sweep(cost_of, base, fine, log_f)
+    log_f = log_f + offset * (fine[1] - fine[0])
+    refined = np.where(np.isfinite(depth), base * np.exp(log_f), np.nan)
+    c0 = np.where(inner & (var_r >= options.min_std ** 2) & (parallax >= options.min_parallax),
+                  c0, np.inf)
+    return refined.astype(np.float32), c0.astype(np.float32), parallax.astype(np.float32)
+
+
+def _cost_function(gray: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                   neighbours: list[tuple[np.ndarray, np.ndarray]], options: PhotometricOptions
+                   ) -> tuple[Callable[[np.ndarray], np.ndarray],
+                              list[tuple[np.ndarray, np.ndarray, np.ndarray]], np.ndarray]:
+    """The matching cost of depth [h, w] at gray's size (see `_zncc_cost`), the neighbours'
+    views (grey, K R_rel rays [3, hw], K t_rel [3, 1]) and the frame's grey variance
+    [h, w] over the window."""
+    h, w = gray.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     rays = np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))  # [3, hw]
     world_from_cam = np.linalg.inv(cam_from_world)
@@ -169,24 +233,24 @@ def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
         # float32: the warps need ~1e-3 px, and the sweep is arithmetic-bound
         views.append((n_gray, (K @ rel[:3, :3] @ rays).astype(np.float32),
                       (K @ rel[:3, 3])[:, None].astype(np.float32)))
-    base = np.where(np.isfinite(depth), depth, 1.0)
-    parallax = _parallax(views, base, options)
     mu_r = _box_mean(gray, options.window_px)
     var_r = np.maximum(_box_mean(gray * gray, options.window_px) - mu_r ** 2, 0.0)
 
     def cost_of(d: np.ndarray) -> np.ndarray:
         return _zncc_cost(gray, mu_r, var_r, views, d, options)
 
-    coarse = np.linspace(-options.search_rel, options.search_rel, options.num_hypotheses)
-    step = coarse[1] - coarse[0]
-    log_f, _, _, inner = _sweep(cost_of, base, coarse, np.zeros((h, w)))
-    fine = np.linspace(-step, step, options.num_fine)
-    log_f, c0, offset, _ = _sweep(cost_of, base, fine, log_f)
-    log_f = log_f + offset * (fine[1] - fine[0])
-    refined = np.where(np.isfinite(depth), base * np.exp(log_f), np.nan)
-    c0 = np.where(inner & (var_r >= options.min_std ** 2) & (parallax >= options.min_parallax),
-                  c0, np.inf)
-    return refined.astype(np.float32), c0.astype(np.float32), parallax.astype(np.float32)
+    return cost_of, views, var_r
+
+
+def _resized(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    return cv2.resize(image.astype(np.float32, copy=False), size, interpolation=cv2.INTER_AREA)
+
+
+def _scaled_K(K: np.ndarray, size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+    """K [3, 3] of an image of size (w, h) resized to new_size (pixel centres on integers)."""
+    sx, sy = new_size[0] / size[0], new_size[1] / size[1]
+    scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+    return scale @ K
 
 
 def _match_px(refined: np.ndarray, take: np.ndarray, parallax: np.ndarray,
@@ -201,12 +265,29 @@ def _match_px(refined: np.ndarray, take: np.ndarray, parallax: np.ndarray,
     return float(np.median(px)) if len(px) >= MIN_ERROR_POINTS else default
 
 
+class _GreyWindow:
+    """Grey float32 frames converted on first use and dropped once the sweep has passed
+    them: a whole clip's would be 0.7 GB at 1,000 frames of 480x360."""
+
+    def __init__(self, frames: np.ndarray, reach: int) -> None:
+        self.frames, self.reach, self.cache = frames, reach, {}
+
+    def at(self, n: int, t: int) -> np.ndarray:
+        """Grey frame n [h, w] while the sweep is at frame t (frames before t - reach go)."""
+        for old in [k for k in self.cache if k < t - self.reach]:
+            del self.cache[old]
+        if n not in self.cache:
+            self.cache[n] = cv2.cvtColor(self.frames[n], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        return self.cache[n]
+
+
 def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarray,
                              world_from_cam: np.ndarray, dynamic_masks: np.ndarray,
                              options: PhotometricOptions | None = None,
                              points: list[tuple[np.ndarray, np.ndarray]] | None = None,
                              prior_sigma: Callable[[int], np.ndarray] | None = None,
-                             progress: Callable[[int], None] | None = None
+                             progress: Callable[[int], None] | None = None,
+                             in_place: bool = False, workers: int = 1
                              ) -> tuple[np.ndarray, np.ndarray]:
     """Aligned depths [T, h, w] refined where neighbour frames confirm them.
 
@@ -220,6 +301,9 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
     match's sigma being its pixel error over the pixel's parallax (an accurate prior is
     kept, a poor one replaced where the parallax allows); without it matched pixels are
     replaced.
+    in_place: write the result into depths (a float32 array; a frame's refinement reads
+    only its own depth, so the result is the same) instead of a copy of it.
+    workers: frames swept in this many forked processes (`sfm.parallel`; same result).
     Returns the depths [T, h, w] float32 and the mean weight the matched depth got over
     each frame's matched pixels (0 where none) [T].
     """
@@ -230,32 +314,45 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
                          f"{dynamic_masks.shape} must agree in [T, h, w]")
     usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
               & np.array([np.isfinite(d).any() for d in depths]))
-    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in frames]
+    if in_place and depths.dtype != np.float32:
+        raise ValueError(f"in_place needs float32 depths, got {depths.dtype}")
     cam_from_world = np.full_like(world_from_cam, np.nan)
     cam_from_world[usable] = np.linalg.inv(world_from_cam[usable])
-    out = np.array(depths, np.float32, copy=True)
-    weight = np.zeros(T)
-    for t in range(T):
+    out = depths if in_place else np.array(depths, np.float32, copy=True)
+    gray = _GreyWindow(frames, max(abs(o) for o in options.offsets))
+    reach = max(abs(o) for o in options.offsets)
+    gray = _GreyWindow(frames, reach)
+
+    def refine(t: int) -> tuple[np.ndarray | None, float]:
+        """Frame t's blended depth [h, w] (None: unchanged) and its match weight."""
         near = neighbour_frames(t, usable, options.offsets) if usable[t] else []
-        if len(near) >= options.best_of:
-            refined, cost, parallax = plane_sweep_frame(
-                gray[t], depths[t], K, cam_from_world[t],
-                [(gray[n], cam_from_world[n]) for n in near], options)
-            take = (cost <= options.max_cost) & ~dynamic_masks[t] & np.isfinite(depths[t])
-            if take.any():
-                match_px = options.match_px
-                if points is not None and len(points[t][1]):
-                    match_px = _match_px(refined, take, parallax, *points[t],
-                                         default=options.match_px)
-                w_match = np.ones(int(take.sum()))
-                if prior_sigma is not None:
-                    sigma_p = prior_sigma(t)[take]
-                    sigma_m = match_px / np.maximum(parallax[take], 1e-6)
-                    w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
-                prior = depths[t][take].astype(np.float64)
-                out[t][take] = np.exp((1 - w_match) * np.log(prior)
-                                      + w_match * np.log(refined[take]))
-                weight[t] = float(np.mean(w_match))
+        if len(near) < options.best_of:
+            return None, 0.0
+        refined, cost, parallax = plane_sweep_frame(
+            gray.at(t, t), depths[t], K, cam_from_world[t],
+            [(gray.at(n, t), cam_from_world[n]) for n in near], options)
+        take = (cost <= options.max_cost) & ~dynamic_masks[t] & np.isfinite(depths[t])
+        if not take.any():
+            return None, 0.0
+        match_px = options.match_px
+        if points is not None and len(points[t][1]):
+            match_px = _match_px(refined, take, parallax, *points[t], default=options.match_px)
+        w_match = np.ones(int(take.sum()))
+        if prior_sigma is not None:
+            sigma_p = prior_sigma(t)[take]
+            sigma_m = match_px / np.maximum(parallax[take], 1e-6)
+            w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
+        blended = np.array(depths[t], np.float32, copy=True)
+        blended[take] = np.exp((1 - w_match) * np.log(blended[take].astype(np.float64))
+                               + w_match * np.log(refined[take]))
+        return blended, float(np.mean(w_match))
+
+    weight = np.zeros(T)
+    # runs of 4 frames per worker: neighbours' greys mostly converted once, progress often
+    for t, (blended, w_t) in enumerate(parallel_map(refine, range(T), workers, 4)):
+        if blended is not None:
+            out[t] = blended
+            weight[t] = w_t
         if progress is not None:
             progress(1)
     return out, weight

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 import sfm
+from sfm.parallel import default_workers
 
 from .fusion import FusionOptions
 from .lk_backend import LkTracker
@@ -56,16 +57,17 @@ class PipelineOptions:
     LK) or "datap" (the network, through onnxruntime). The defaults (LK tracks, epipolar
     segmentation) are the combination that gives the best poses in docs/benchmarks.md
     ("End to end") with the current checkpoints; the DATAP tracker with the learned head
-    is one option away. threads:
-    onnxruntime intra-op threads (None: all cores). depth: "builtin", "none", or the path
-    of a user ONNX depth model. consistent_depth: align each frame's depth to its
-    neighbours through the static tracks before use. segmentation: one of
-    SEGMENTATION_MODES. intrinsics: known (fx, fy, cx, cy) in input pixels, else the focal
-    length is estimated. model_dir: the exported models (default: the ones shipped in the
-    package). fuse: build the cloud. resize_long_side: frames are shrunk to this long side
-    as they are read (less memory and decoding work on big videos); results are still
-    reported in input pixels. static_camera_test: before segmentation, test whether the
-    camera is still (runtime.static_camera); if so, every track that moves is dynamic.
+    is one option away. threads: CPU cores to use (onnxruntime intra-op threads, and
+    processes for the SfM's focal search and the fusion's plane sweep; None: all cores).
+    depth: "builtin", "none", or the path of a user ONNX depth model. consistent_depth:
+    align each frame's depth to its neighbours through the static tracks before use.
+    segmentation: one of SEGMENTATION_MODES. intrinsics: known (fx, fy, cx, cy) in input
+    pixels, else the focal length is estimated. model_dir: the exported models (default:
+    the ones shipped in the package). fuse: build the cloud. resize_long_side: frames are
+    shrunk to this long side as they are read (less memory and decoding work on big
+    videos); results are still reported in input pixels. static_camera_test: before
+    segmentation, test whether the camera is still (runtime.static_camera); if so, every
+    track that moves is dynamic.
     refine: with the network tracker, sharpen its positions by LK on the frames as read
     (runtime.lk_refine; the network works at 256x192); None: the network's positions.
     """
@@ -377,6 +379,7 @@ class Pipeline:
         try:
             return sfm.reconstruct(stream.tracks, stream.visible, read_size,
                                    static_weight=weight, intrinsics=intrinsics,
+                                   options=sfm.PipelineOptions(workers=self._workers()),
                                    progress=report)
         except sfm.SfmInputError as err:
             raise InputError(f"cannot reconstruct this clip: {err}") from err
@@ -384,6 +387,10 @@ class Pipeline:
             raise InputError(f"no camera motion could be recovered: {err}") from err
         finally:
             bar.close()
+
+    def _workers(self) -> int:
+        """Processes for the parallel parts of the SfM and the fusion."""
+        return self.options.threads or default_workers()
 
     def _fuse(self, work: np.ndarray, depth_maps: np.ndarray, tracks_work: np.ndarray, stream,
               is_dynamic: np.ndarray, rec: sfm.Reconstruction, K: np.ndarray,
@@ -402,6 +409,6 @@ class Pipeline:
         with tqdm(total=total, desc="fuse", unit="frame", disable=not progress,
                   leave=False) as bar:
             cloud, aligned, fit = fuse_inputs(inputs, self.options.fusion,
-                                              progress=bar.update)
+                                              progress=bar.update, workers=self._workers())
         info["depth_aligned_frames"] = int(np.isfinite(fit[:, 0]).sum())
         return (*cloud.combined(), aligned)

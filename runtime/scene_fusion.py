@@ -250,10 +250,11 @@ def fusion_passes(options: FusionOptions) -> int:
 
 
 def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
-                progress: Progress | None = None
+                progress: Progress | None = None, workers: int = 1
                 ) -> tuple[SceneCloud, np.ndarray, np.ndarray]:
     """Align, mask and fuse: (cloud, aligned depth [T, h, w], per-frame fit [T, 5] of
-    `align_frame_depths`). options.mask_radius_px overrides the saved radius."""
+    `align_frame_depths`). options.mask_radius_px overrides the saved radius; workers:
+    processes for the plane sweep (`refine_depth_photometric`)."""
     options = options or FusionOptions()
     cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
     ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
@@ -280,7 +281,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
         aligned, _ = refine_depth_photometric(inputs.frames, aligned, inputs.K,
                                               world_from_cam, masks, options.photometric,
                                               points=points, prior_sigma=prior_sigma,
-                                              progress=progress)
+                                              progress=progress, in_place=True,
+                                              workers=workers)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
                        progress)
     return cloud, aligned, fit

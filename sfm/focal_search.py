@@ -25,7 +25,7 @@ refines it again.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +41,8 @@ logger = logging.getLogger(__name__)
 
 #: reconstruct_subset(tracks, camera, refine_focal) -> Reconstruction
 SubsetReconstructor = Callable[[TrackSet, Camera, bool], Reconstruction]
+#: mapper(fn, items) -> iterable of fn(item), in the order of items
+Mapper = Callable[[Callable[[float], np.ndarray], list[float]], Iterable[np.ndarray]]
 
 
 @dataclass
@@ -210,7 +212,8 @@ def truncated_scores(errors_sq: np.ndarray, truncation_px: float,
 def search_focal(tracks: TrackSet, static_visible: np.ndarray,
                  reconstruct_subset: SubsetReconstructor,
                  options: FocalSearchOptions | None = None,
-                 extra_candidates_px: tuple[float, ...] = ()) -> FocalSearchResult:
+                 extra_candidates_px: tuple[float, ...] = (),
+                 mapper: Mapper = lambda fn, items: map(fn, items)) -> FocalSearchResult:
     """The focal whose fixed-focal reconstruction of a clip subset fits best.
 
     Args:
@@ -220,6 +223,8 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
             SfmCancelled, which stops the search.
         options: candidates, subset and score. extra_candidates_px: more candidates (e.g.
             the two-view estimate).
+        mapper: mapper(fn, items) -> fn(item) for each item in order (e.g. `functools.
+            partial(sfm.parallel.parallel_map, workers=2)`: the candidates are independent).
     Returns:
         A FocalSearchResult (focal_px nan when every candidate failed).
     """
@@ -248,7 +253,10 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
             return nan, f
         return reprojection_errors_sq(rec, sub.xy, mask), rec.camera.fx
 
-    e2 = np.stack([errors(float(f), False)[0] for f in grid])  # [G, M]
+    def fixed(f: float) -> np.ndarray:
+        return errors(float(f), False)[0]
+
+    e2 = np.stack(list(mapper(fixed, list(grid))))  # [G, M]
     scores = truncated_scores(e2, opts.truncation_px)
     # most candidates without a reconstruction (pure rotation, too little parallax): the
     # few that got one are not evidence about the focal
@@ -256,7 +264,7 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
         return FocalSearchResult(float("nan"), grid, scores, -1, False)
     if opts.midpoint_candidates:
         grid, e2 = _add_midpoints(grid, e2, int(np.nanargmin(scores)),
-                                  lambda f: errors(f, False)[0])
+                                  lambda fs: np.stack(list(mapper(fixed, fs))))
         scores = truncated_scores(e2, opts.truncation_px)
     k = int(np.nanargmin(scores))
     focal, refined = float(grid[k]), False
@@ -272,14 +280,15 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
 
 
 def _add_midpoints(grid: np.ndarray, errors_sq: np.ndarray, best: int,
-                   errors_of: Callable[[float], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                   errors_of: Callable[[list[float]], np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The grid [G] and its errors [G, M] with the geometric midpoints between grid[best]
-    and its neighbours added (sorted by focal)."""
+    and its neighbours added (sorted by focal); errors_of(focals) -> [len(focals), M]."""
     mids = [float(np.sqrt(grid[best] * grid[j])) for j in (best - 1, best + 1)
             if 0 <= j < grid.size]
     if not mids:
         return grid, errors_sq
     grid = np.concatenate([grid, mids])
-    errors_sq = np.concatenate([errors_sq, np.stack([errors_of(f) for f in mids])])
+    errors_sq = np.concatenate([errors_sq, errors_of(mids)])
     order = np.argsort(grid)
     return grid[order], errors_sq[order]

@@ -31,6 +31,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 
 import numpy as np
 
@@ -45,6 +46,7 @@ from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
+from sfm.parallel import in_worker, parallel_map
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
 from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
 from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
@@ -168,6 +170,9 @@ class PipelineOptions:
     skip: tuple[str, ...] = ()
     #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
     max_blas_threads: int | None = 1
+    #: processes for the focal search's candidates (forked, see sfm.parallel; 1: this
+    #: process only). The result does not depend on it.
+    workers: int = 1
 
     def to_dict(self) -> dict:
         """JSON-ready nested dict of every option."""
@@ -286,10 +291,12 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 extra = (est.focal_px,) if est.source != "prior" else ()
 
                 def subset(sub: TrackSet, cam: Camera, refine: bool) -> Reconstruction:
-                    run.report(0.5)  # lets the progress callback stop the search
+                    if not in_worker():  # progress is the parent's to show
+                        run.report(0.5)  # lets the progress callback stop the search
                     return _reconstruct_subset(sub, cam, refine, opts)
 
-                fs = search_focal(ts, static, subset, opts.focal_search, extra)
+                fs = search_focal(ts, static, subset, opts.focal_search, extra,
+                                  mapper=partial(parallel_map, workers=opts.workers))
                 stats["self_calibration"]["focal_search"] = {
                     "candidates_px": fs.candidates_px.tolist(), "scores": fs.scores.tolist(),
                     "best_index": fs.best_index, "refined": fs.refined}
@@ -600,7 +607,7 @@ def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
                        max_principal_point_std_px=0.0,
                        refine_given_intrinsics=refine_focal,
                        refine_given_principal_point=fs.refine_principal_point,
-                       max_calibration_passes=1, skip=(), max_blas_threads=None)
+                       max_calibration_passes=1, skip=(), max_blas_threads=None, workers=1)
     return _reconstruct(sub.xy, sub.visible, (sub.width, sub.height), sub.static_weight,
                         camera, sub_opts, None)
 

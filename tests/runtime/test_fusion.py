@@ -5,6 +5,7 @@ from scipy.spatial import cKDTree
 import synth
 from runtime.fusion import (
     FusionOptions,
+    _voxel_sums,  # the grouping behind fuse_static_points
     align_depth_scale_shift,
     backproject,
     clean_cloud,
@@ -169,3 +170,20 @@ def test_fusion_options_are_checked():
         FusionOptions(edge_rel=-1)
     with pytest.raises(ValueError, match="chunk_frames"):
         FusionOptions(chunk_frames=-1)
+
+
+def test_voxel_sums_group_rows_by_key_packed_or_not():
+    rng = np.random.default_rng(3)
+    keys = rng.integers(-5, 5, size=(2000, 3))
+    values = rng.normal(size=(2000, 2))
+    unique, sums = _voxel_sums(keys, values)
+    assert len(unique) == len(np.unique(keys, axis=0))
+    for row in (0, 17, len(unique) - 1):
+        rows = np.all(keys == unique[row], axis=1)
+        np.testing.assert_allclose(sums[row], values[rows].sum(axis=0))
+    far = keys.copy()
+    far[0] = (1 << 30, 0, 0)  # beyond the packed range: the row sort takes over
+    far_unique, far_sums = _voxel_sums(far, values)
+    assert far_unique[-1].tolist() == [1 << 30, 0, 0]
+    np.testing.assert_allclose(far_sums[-1], values[0])
+    np.testing.assert_allclose(far_sums.sum(axis=0), values.sum(axis=0))

@@ -1,6 +1,8 @@
 """Local plane sweep: a textured plane seen by sideways-moving cameras gets its depth back
 from a prior 15 % off; masked, unaligned and textureless pixels are left alone."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -42,15 +44,32 @@ def _scene(num_frames: int = 5, baseline: float = 0.6, textured: bool = True):
 OPTIONS = PhotometricOptions(offsets=(-2, -1, 1, 2), search_rel=0.3, window_px=7)
 
 
-def test_a_wrong_prior_depth_is_pulled_onto_the_plane():
+@pytest.mark.parametrize("coarse_scale", [0.5, 1.0])
+def test_a_wrong_prior_depth_is_pulled_onto_the_plane(coarse_scale):
     frames, K, poses = _scene()
     prior = np.full((5, H, W), Z * 1.15, np.float32)
     masks = np.zeros((5, H, W), bool)
-    out, weight = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    options = replace(OPTIONS, coarse_scale=coarse_scale)
+    out, weight = refine_depth_photometric(frames, prior, K, poses, masks, options)
     mid = out[2, 8:-8, 8:-8]
     assert weight[2] == 1.0  # no SfM points given: matched pixels are replaced
     assert np.median(np.abs(mid / Z - 1)) < 0.01
     assert np.mean(np.abs(mid / Z - 1) < 0.03) > 0.8
+    # in place: the same result, written into the input
+    same = prior.copy()
+    inplace, weight_inplace = refine_depth_photometric(frames, same, K, poses, masks, options,
+                                                       in_place=True)
+    assert inplace is same
+    np.testing.assert_array_equal(inplace, out)
+    np.testing.assert_array_equal(weight_inplace, weight)
+    # frames swept in two forked workers: the same result
+    forked, weight_forked = refine_depth_photometric(frames, prior, K, poses, masks, options,
+                                                     workers=2)
+    np.testing.assert_array_equal(forked, out)
+    np.testing.assert_array_equal(weight_forked, weight)
+    with pytest.raises(ValueError, match="float32"):
+        refine_depth_photometric(frames, prior.astype(np.float64), K, poses, masks, OPTIONS,
+                                 in_place=True)
 
 
 def test_masked_unaligned_and_textureless_pixels_keep_their_depth():
@@ -107,3 +126,5 @@ def test_neighbours_and_bad_input():
         PhotometricOptions(offsets=(0, 1))
     with pytest.raises(ValueError, match="odd"):
         PhotometricOptions(window_px=4)
+    with pytest.raises(ValueError, match="coarse_scale"):
+        PhotometricOptions(coarse_scale=0.0)

@@ -118,6 +118,10 @@ def test_focal_search_is_recorded_and_two_view_still_available():
     rec2 = _run(clip, options=PipelineOptions(self_calibration_method="two_view"))
     assert rec2.stats["self_calibration"]["source"] == "fundamental"
     assert "focal_search" not in rec2.stats["self_calibration"]
+    # the candidates in two forked workers: the same search, the same reconstruction
+    rec3 = _run(clip, options=PipelineOptions(workers=2))
+    assert rec3.stats["self_calibration"] == sc
+    np.testing.assert_array_equal(rec3.cam_from_world, rec.cam_from_world)
 
 
 def test_bad_input_errors():
