@@ -29,6 +29,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,17 +122,48 @@ def tracker_rows(checkpoint: Path, model_dir: Path | None, threads: int, repeats
     return rows
 
 
+def _tree_pss_mb(pid: int) -> float:
+    """Proportional set size (MB) of a process and its descendants: pages the forked
+    workers share with their parent count once in all, unlike a sum of RSS."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += float(line.split()[1]) / 1024
+                    break
+            todo += [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
+        except (OSError, ValueError):
+            continue  # gone meanwhile, or not Linux
+    return total
+
+
 def run_datap(source: Path, out_dir: Path, extra: list[str]) -> dict:
-    """datap-run on one clip in a child process: wall s, its peak RSS (MB), exit code."""
+    """datap-run on one clip in a child process: wall s, its peak RSS (MB), the peak
+    proportional set size of it and its worker processes (sampled every 0.5 s), exit code."""
     cmd = [sys.executable, "-c", "from runtime.cli import main; raise SystemExit(main())",
            str(source), "-o", str(out_dir), "--quiet", *extra]
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    peak_pss = [0.0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(0.5):
+            peak_pss[0] = max(peak_pss[0], _tree_pss_mb(proc.pid))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     stderr = proc.stderr.read() if proc.stderr else ""
-    _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not all children's
+    # ru_maxrss: the largest of this child and its waited-for workers, not their sum
+    _, status, usage = os.wait4(proc.pid, 0)
+    done.set()
+    sampler.join()
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - start
-    row = dict(wall_s=wall, peak_mb=usage.ru_maxrss / 1024, exit_code=proc.returncode)
+    row = dict(wall_s=wall, peak_mb=usage.ru_maxrss / 1024, peak_pss_mb=peak_pss[0],
+               exit_code=proc.returncode)
     if proc.returncode != 0:
         row["note"] = stderr.strip().splitlines()[-1][:200] if stderr.strip() else "failed"
     return row
@@ -162,7 +194,8 @@ def pipeline_rows(args: argparse.Namespace) -> list[dict]:
 
 
 PIPELINE_COLUMNS = [("system", "system", ""), ("clip", "clip", ""),
-                    ("wall_s", "wall s", ".1f"), ("peak_mb", "peak memory MB", ".0f"),
+                    ("wall_s", "wall s", ".1f"), ("peak_mb", "peak RSS MB", ".0f"),
+                    ("peak_pss_mb", "peak PSS MB (with workers)", ".0f"),
                     ("exit_code", "exit", ""), ("note", "note", "")]
 
 

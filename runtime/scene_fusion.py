@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sfm.parallel import parallel_map
+
 from .dense_labels import dynamic_mask
 from .depth_correction import (
     CorrectionOptions,
@@ -124,7 +126,7 @@ def aligned_sigma(aligned: np.ndarray, xy: np.ndarray, z: np.ndarray, fit: np.nd
 def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
                        static_points: np.ndarray, point_ok: np.ndarray,
                        cam_from_world: np.ndarray, max_rel_residual: float = 0.0,
-                       correction: CorrectionOptions | None = None
+                       correction: CorrectionOptions | None = None, workers: int = 1
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Each frame's depth scaled and shifted onto the SfM depth of its static points.
 
@@ -136,6 +138,7 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
     (0: every fit is kept).
     correction: after the fit, the depth is corrected towards the inlier points' SfM depth
     by `runtime.depth_correction.correct_depth` (None: scale and shift only).
+    workers: frames aligned in this many forked processes (`sfm.parallel`; same result).
     Returns aligned depth [T, h, w] float32 (NaN where a frame could not be aligned or the
     result is not in front of the camera) and per frame [T, 5]: scale, shift, points used,
     and the depth's error at held-out points (median |log(z / depth)|, see
@@ -144,20 +147,22 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
     T = depths.shape[0]
     aligned = np.full(depths.shape, np.nan, np.float32)
     fit = np.full((T, 5), np.nan)
-    for t in range(T):
+
+    def align(t: int) -> tuple[np.ndarray, tuple] | None:
+        """Frame t's aligned depth [h, w] and its fit row, None when it cannot be aligned."""
         xy, z = frame_points(tracks, visible, static_points, point_ok, cam_from_world, t)
         if len(z) < MIN_ALIGN_POINTS:
-            continue
+            return None
         d = sample_nearest(depths[t], xy)
         ok = np.isfinite(d)
         if ok.sum() < MIN_ALIGN_POINTS:
-            continue
+            return None
         scale, shift, inlier = align_depth_scale_shift(d[ok], z[ok])
         if not scale > 0:
-            continue
+            return None
         residual = np.median(np.abs(scale * d[ok] + shift - z[ok]) / z[ok])
         if max_rel_residual > 0 and not residual <= max_rel_residual:
-            continue
+            return None
         frame = scale * depths[t].astype(np.float64) + shift
         frame = np.where(frame > 0, frame, np.nan)
         used = np.flatnonzero(ok)[inlier]
@@ -166,8 +171,11 @@ def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarr
         if correction is not None:
             corrected = _held_out_error(frame, xy[used], z[used], correction)
             frame = correct_depth(frame, xy[used], z[used], correction)
-        aligned[t] = frame
-        fit[t] = scale, shift, len(used), corrected, plain
+        return frame.astype(np.float32), (scale, shift, len(used), corrected, plain)
+
+    for t, done in enumerate(parallel_map(align, range(T), workers, 4)):
+        if done is not None:
+            aligned[t], fit[t] = done
     return aligned, fit
 
 
@@ -254,7 +262,7 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                 ) -> tuple[SceneCloud, np.ndarray, np.ndarray]:
     """Align, mask and fuse: (cloud, aligned depth [T, h, w], per-frame fit [T, 5] of
     `align_frame_depths`). options.mask_radius_px overrides the saved radius; workers:
-    processes for the plane sweep (`refine_depth_photometric`)."""
+    processes for the alignment and the plane sweep (same result)."""
     options = options or FusionOptions()
     cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
     ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
@@ -263,7 +271,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
     aligned, fit = align_frame_depths(inputs.depth, inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
                                       static_ok, cam_from_world,
-                                      options.max_align_residual, options.correction)
+                                      options.max_align_residual, options.correction,
+                                      workers=workers)
     radius = options.mask_radius_px or inputs.mask_radius_px
     masks = dynamic_masks(inputs.tracks, inputs.visible, inputs.is_dynamic, inputs.work_size,
                           radius, aligned if options.mask_depth_rel > 0 else None,
