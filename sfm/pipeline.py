@@ -170,8 +170,8 @@ class PipelineOptions:
     skip: tuple[str, ...] = ()
     #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
     max_blas_threads: int | None = 1
-    #: processes for the focal search's candidates (forked, see sfm.parallel; 1: this
-    #: process only). The result does not depend on it.
+    #: processes for the focal search's candidates and the view graph's pairs (forked, see
+    #: sfm.parallel; 1: this process only). The result does not depend on it.
     workers: int = 1
 
     def to_dict(self) -> dict:
@@ -317,7 +317,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
         stats["calibration_passes"] = calibration_pass + 1
         # 2. view graph
         with run.stage("view_graph"):
-            graph = build_view_graph(ts, static, camera.K, opts.view_graph, run.report)
+            graph = build_view_graph(ts, static, camera.K, opts.view_graph, run.report,
+                                     workers=opts.workers)
             vf = opts.view_graph_filter
             filter_pairs_by_inliers(graph, vf.min_inliers, vf.min_inlier_ratio)
             valid = graph.valid_pairs()

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sfm.parallel import parallel_map
 from sfm.relative_pose import RelativePoseOptions, estimate_relative_pose
 from sfm.scene import ImagePair, TrackSet, ViewGraph
 
@@ -69,6 +70,7 @@ def build_view_graph(
     K: np.ndarray,
     options: ViewGraphOptions | None = None,
     progress: Callable[[float], None] | None = None,
+    workers: int = 1,
 ) -> ViewGraph:
     """Verify the selected pairs with a robust essential matrix and record their geometry.
 
@@ -78,6 +80,7 @@ def build_view_graph(
         K: [3, 3] current intrinsics.
         options: pair selection and relative-pose options.
         progress: called with the fraction of pairs done, in [0, 1].
+        workers: pairs verified in this many forked processes (sfm.parallel; same graph).
     Returns:
         A ViewGraph whose pairs are all the selected pairs; those without a valid two-view
         model are marked invalid with a reason.
@@ -85,13 +88,23 @@ def build_view_graph(
     opts = options or ViewGraphOptions()
     candidates = select_pairs(static_visible, opts.strides, opts.min_covisible_tracks)
     graph = ViewGraph(num_frames=tracks.num_frames)
-    for k, (i, j, count) in enumerate(candidates):
+    pair_tracks = []
+    for i, j, _ in candidates:
         idx = np.flatnonzero(static_visible[:, i] & static_visible[:, j])
         if idx.size > opts.max_points_per_pair:
             idx = idx[np.linspace(0, idx.size - 1, opts.max_points_per_pair).astype(np.int64)]
-        x1, x2 = tracks.xy[idx, i], tracks.xy[idx, j]
-        flow = float(np.median(np.linalg.norm(x2 - x1, axis=1)))
-        pose = estimate_relative_pose(x1, x2, K, opts.relative_pose)
+        pair_tracks.append(idx)
+
+    def verify(k: int):
+        i, j, _ = candidates[k]
+        idx = pair_tracks[k]
+        return estimate_relative_pose(tracks.xy[idx, i], tracks.xy[idx, j], K,
+                                      opts.relative_pose)
+
+    poses = parallel_map(verify, range(len(candidates)), workers, chunksize=16)
+    for k, ((i, j, count), idx, pose) in enumerate(zip(candidates, pair_tracks, poses,
+                                                       strict=True)):
+        flow = float(np.median(np.linalg.norm(tracks.xy[idx, j] - tracks.xy[idx, i], axis=1)))
         if pose is None:
             graph.pairs.append(ImagePair(int(i), int(j), np.eye(3), np.zeros(3), int(count), idx,
                                          np.zeros(0, np.int64), float("nan"), False, flow,
