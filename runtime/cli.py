@@ -144,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fuse the aligned depth as it is: no plane sweep against "
                              "neighbour frames (about 0.2-0.4 s a frame less; a less "
                              "accurate cloud)")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="CPU cores to use: onnxruntime threads and worker processes "
+                             "(default: all)")
     parser.add_argument("--video", action="store_true", help="also write tracks.mp4")
     parser.add_argument("--save-depth", action="store_true",
                         help="also write the aligned depth maps and what `python -m "
