@@ -46,6 +46,7 @@ from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
+from sfm.keyframes import KeyframeOptions, keyframe_indices, register_by_pnp
 from sfm.parallel import in_worker, parallel_map
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
 from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
@@ -58,7 +59,12 @@ from sfm.track_filters import (
     noise_sigma_px,
     select_tracks,
 )
-from sfm.triangulation import TriangulationOptions, reprojection_errors, triangulate_tracks
+from sfm.triangulation import (
+    TriangulationOptions,
+    TriangulationResult,
+    reprojection_errors,
+    triangulate_tracks,
+)
 from sfm.view_graph import ViewGraphOptions, build_view_graph
 from sfm.view_graph_filters import (
     filter_pairs_by_inliers,
@@ -170,6 +176,10 @@ class PipelineOptions:
     skip: tuple[str, ...] = ()
     #: BLAS threads while the pipeline runs (None: leave as is); see sfm.threads
     max_blas_threads: int | None = 1
+    #: clips longer than this run on this many evenly spaced keyframes, the other frames
+    #: posed by PnP (sfm.keyframes; 0: every frame, however many)
+    max_full_frames: int = 300
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     #: processes for the focal search's candidates and the view graph's pairs (forked, see
     #: sfm.parallel; 1: this process only). The result does not depend on it.
     workers: int = 1
@@ -258,8 +268,58 @@ def reconstruct(
         raise ValueError(f"self_calibration_method must be one of {SELF_CALIBRATION_METHODS}, "
                          f"got {opts.self_calibration_method!r}")
     with blas_threads(opts.max_blas_threads):
+        if opts.max_full_frames > 0 and np.ndim(tracks) == 3 and (
+                np.shape(tracks)[1] > opts.max_full_frames):
+            rec = _reconstruct_keyframes(tracks, visible, image_size, static_weight,
+                                         intrinsics, opts, progress)
+            if rec is not None:
+                return rec
         return _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
                             progress)
+
+
+def _reconstruct_keyframes(tracks, visible, image_size, static_weight, intrinsics,
+                           opts: PipelineOptions, progress: ProgressCallback | None
+                           ) -> Reconstruction | None:
+    """The pipeline on opts.max_full_frames keyframes, the other frames posed by PnP and
+    every static track triangulated again (sfm.keyframes); None when the keyframes give no
+    3D reconstruction (the caller then runs on every frame)."""
+    ts = prepare_tracks(tracks, visible, image_size, static_weight, opts.inputs)
+    T = ts.num_frames
+    keys = keyframe_indices(T, opts.max_full_frames)
+    rec = _reconstruct(ts.xy[:, keys], ts.visible[:, keys], (ts.width, ts.height),
+                       ts.static_weight[:, keys], intrinsics,
+                       replace(opts, max_full_frames=0), progress)
+    if rec.status != "ok":
+        logger.info("keyframes gave %s: reconstructing every frame", rec.status)
+        return None
+    run = _Run(progress, ())
+    run.timings = dict(rec.timings_s)
+    with run.stage("final_triangulation"):
+        # the keyframes' checked points only: their tracks passed triangulation and the
+        # track rejection there
+        usable = static_mask(ts, opts.inputs.min_static_weight) & rec.point_inlier[:, None]
+        cam_from_world = np.full((T, 4, 4), np.nan)
+        cam_from_world[keys] = rec.cam_from_world
+        others = np.setdiff1d(np.arange(T), keys)
+        cam_from_world = register_by_pnp(rec.points, ts.xy, usable, rec.camera.K,
+                                         rec.camera.k1, cam_from_world, others,
+                                         opts.keyframes)
+        tri, registered, obs_inlier, point_err = triangulate_all(
+            ts, usable, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], rec.camera, opts)
+    cam_from_world[~registered] = np.nan
+    stats = dict(rec.stats, num_frames=T, num_keyframes=int(keys.size),
+                 num_registered=int(registered.sum()), num_points=int(tri.valid.sum()))
+    message = (f"{int(registered.sum())}/{T} frames registered ({keys.size} keyframes, the "
+               f"others by PnP), {int(tri.valid.sum())} points, f = {rec.camera.fx:.1f} px "
+               f"({rec.focal_source})")
+    logger.info(message)
+    return Reconstruction(cam_from_world=cam_from_world, camera=rec.camera,
+                          points=np.where(tri.valid[:, None], tri.points, np.nan),
+                          point_inlier=tri.valid, point_error_px=point_err,
+                          observation_inlier=obs_inlier, registered=registered, status="ok",
+                          message=message, focal_source=rec.focal_source,
+                          timings_s=run.timings, stats=stats, view_graph=rec.view_graph)
 
 
 def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
@@ -452,17 +512,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     # 7. final triangulation of every static track
     with run.stage("final_triangulation"):
-        all_obs = ts.observations(static & ~rejected[:, None])
-        posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
-        tri = triangulate_tracks(R, t, camera.K, all_obs, N, opts.triangulation, k1=camera.k1)
-        per_frame = np.bincount(all_obs.frame[tri.obs_inlier], minlength=T)
-        registered = posed & (per_frame >= opts.motion.min_observations_per_frame)
-        obs_inlier = np.zeros((N, T), bool)
-        obs_inlier[all_obs.track, all_obs.frame] = tri.obs_inlier
-        err_sum = np.bincount(all_obs.track[tri.obs_inlier], tri.error_px[tri.obs_inlier], N)
-        err_cnt = np.bincount(all_obs.track[tri.obs_inlier], minlength=N)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            point_err = np.where(err_cnt > 0, err_sum / err_cnt, np.nan)
+        tri, registered, obs_inlier, point_err = triangulate_all(
+            ts, static & ~rejected[:, None], R, t, camera, opts)
 
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
@@ -494,6 +545,27 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                           observation_inlier=obs_inlier, registered=registered, status="ok",
                           message=message, focal_source=focal_source, timings_s=run.timings,
                           stats=stats, view_graph=graph)
+
+
+def triangulate_all(ts: TrackSet, usable: np.ndarray, R: np.ndarray, t: np.ndarray,
+                    camera: Camera, opts: PipelineOptions
+                    ) -> tuple[TriangulationResult, np.ndarray, np.ndarray, np.ndarray]:
+    """Every usable observation (usable [N, T] bool) triangulated with the poses R [T, 3, 3],
+    t [T, 3] (NaN: unposed): (the triangulation, registered [T] bool: posed with enough
+    inlier observations, observation inliers [N, T], mean inlier error per point [N])."""
+    N, T = usable.shape
+    all_obs = ts.observations(usable)
+    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    tri = triangulate_tracks(R, t, camera.K, all_obs, N, opts.triangulation, k1=camera.k1)
+    per_frame = np.bincount(all_obs.frame[tri.obs_inlier], minlength=T)
+    registered = posed & (per_frame >= opts.motion.min_observations_per_frame)
+    obs_inlier = np.zeros((N, T), bool)
+    obs_inlier[all_obs.track, all_obs.frame] = tri.obs_inlier
+    err_sum = np.bincount(all_obs.track[tri.obs_inlier], tri.error_px[tri.obs_inlier], N)
+    err_cnt = np.bincount(all_obs.track[tri.obs_inlier], minlength=N)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        point_err = np.where(err_cnt > 0, err_sum / err_cnt, np.nan)
+    return tri, registered, obs_inlier, point_err
 
 
 def _keep_previous_pass(previous: tuple, stats: dict, reason: str) -> tuple:
