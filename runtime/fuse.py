@@ -117,7 +117,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-depth-maps", action="store_true",
                    help="do not rewrite depth/*.npy")
     p.add_argument("--threads", type=int, default=None,
-                   help="CPU cores for the plane sweep (default: all)")
+                   help="CPU cores for the depth alignment and plane sweep (default: all)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
 

@@ -177,7 +177,8 @@ def plane_sweep_frame(gray: np.ndarray, depth: np.ndarray, K: np.ndarray,
                                                                         np.ndarray]],
                       options: PhotometricOptions
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Best depth per pixel of one frame, its cost and its parallax, coarse to fine.
+    """Best depth per pixel of one frame, its cost and its parallax, coarse to fine (the
+    coarse search on frames resized by options.coarse_scale, the fine one at full size).
 
     gray [h, w] float32 grey levels; depth [h, w] aligned depth (NaN: none); K [3, 3];
     cam_from_world [4, 4] of this frame; neighbours: (gray [h, w] float32,

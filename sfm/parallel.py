@@ -65,10 +65,12 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
             yield fn(item)
         return
     _job, _items = fn, items
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(items)),
+                               mp_context=multiprocessing.get_context("fork"),
+                               initializer=_mark_worker)
     try:
-        with ProcessPoolExecutor(max_workers=min(workers, len(items)),
-                                 mp_context=multiprocessing.get_context("fork"),
-                                 initializer=_mark_worker) as pool:
-            yield from pool.map(_run, range(len(items)), chunksize=max(chunksize, 1))
+        yield from pool.map(_run, range(len(items)), chunksize=max(chunksize, 1))
     finally:
+        # a caller that stops early (an error, a cancelled run) drops the jobs not started
+        pool.shutdown(wait=True, cancel_futures=True)
         _job, _items = None, ()

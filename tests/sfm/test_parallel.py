@@ -47,3 +47,11 @@ def test_nested_maps_run_serially_inside_a_worker():
 
     assert all(parallel_map(outer, [0, 1], workers=2))
     assert default_workers() >= 1
+
+
+def test_a_caller_that_stops_early_leaves_the_pool_usable_again():
+    results = parallel_map(lambda i: i, list(range(40)), workers=2)
+    assert next(results) == 0
+    results.close()  # e.g. a cancelled run
+    assert list(parallel_map(lambda i: (i, in_worker()), [0, 1], workers=2)) == [
+        (0, True), (1, True)]
