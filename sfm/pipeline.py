@@ -268,22 +268,29 @@ def reconstruct(
         raise ValueError(f"self_calibration_method must be one of {SELF_CALIBRATION_METHODS}, "
                          f"got {opts.self_calibration_method!r}")
     with blas_threads(opts.max_blas_threads):
+        attempt: dict = {}
         if opts.max_full_frames > 0 and np.ndim(tracks) == 3 and (
                 np.shape(tracks)[1] > opts.max_full_frames):
+            start = time.perf_counter()
             rec = _reconstruct_keyframes(tracks, visible, image_size, static_weight,
-                                         intrinsics, opts, progress)
+                                         intrinsics, opts, progress, attempt)
             if rec is not None:
                 return rec
-        return _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
-                            progress)
+            attempt["seconds"] = time.perf_counter() - start
+        rec = _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
+                           progress)
+        if attempt:  # what the keyframes cost before this run on every frame
+            rec.stats["keyframe_attempt"] = attempt
+            rec.timings_s = {"keyframe_attempt": attempt["seconds"], **rec.timings_s}
+        return rec
 
 
 def _reconstruct_keyframes(tracks, visible, image_size, static_weight, intrinsics,
-                           opts: PipelineOptions, progress: ProgressCallback | None
-                           ) -> Reconstruction | None:
+                           opts: PipelineOptions, progress: ProgressCallback | None,
+                           attempt: dict) -> Reconstruction | None:
     """The pipeline on opts.max_full_frames keyframes, the other frames posed by PnP and
     every static track triangulated again (sfm.keyframes); None when the keyframes give no
-    3D reconstruction (the caller then runs on every frame)."""
+    3D reconstruction (the caller then runs on every frame; attempt gets their status)."""
     ts = prepare_tracks(tracks, visible, image_size, static_weight, opts.inputs)
     T = ts.num_frames
     keys = keyframe_indices(T, opts.max_full_frames)
@@ -292,6 +299,7 @@ def _reconstruct_keyframes(tracks, visible, image_size, static_weight, intrinsic
                        replace(opts, max_full_frames=0), progress)
     if rec.status != "ok":
         logger.info("keyframes gave %s: reconstructing every frame", rec.status)
+        attempt.update(keyframes=int(keys.size), status=rec.status)
         return None
     run = _Run(progress, ())
     run.timings = dict(rec.timings_s)

@@ -57,3 +57,5 @@ def test_keyframes_without_a_3d_result_fall_back_to_every_frame():
                       options=PipelineOptions(max_full_frames=10))
     assert rec.status == "pure_rotation" and rec.registered.sum() == 30
     assert "num_keyframes" not in rec.stats
+    assert rec.stats["keyframe_attempt"]["status"] == "pure_rotation"
+    assert rec.timings_s["keyframe_attempt"] > 0
