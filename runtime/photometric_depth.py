@@ -320,7 +320,6 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
     cam_from_world = np.full_like(world_from_cam, np.nan)
     cam_from_world[usable] = np.linalg.inv(world_from_cam[usable])
     out = depths if in_place else np.array(depths, np.float32, copy=True)
-    gray = _GreyWindow(frames, max(abs(o) for o in options.offsets))
     reach = max(abs(o) for o in options.offsets)
     gray = _GreyWindow(frames, reach)
 

@@ -58,7 +58,8 @@ class PipelineOptions:
     segmentation) are the combination that gives the best poses in docs/benchmarks.md
     ("End to end") with the current checkpoints; the DATAP tracker with the learned head
     is one option away. threads: CPU cores to use (onnxruntime intra-op threads, and
-    processes for the SfM's focal search and the fusion's plane sweep; None: all cores).
+    processes for the SfM's focal search and view graph and the fusion's depth alignment
+    and plane sweep; None: all cores).
     depth: "builtin", "none", or the path of a user ONNX depth model. consistent_depth:
     align each frame's depth to its neighbours through the static tracks before use.
     segmentation: one of SEGMENTATION_MODES. intrinsics: known (fx, fy, cx, cy) in input

@@ -256,15 +256,18 @@ def search_focal(tracks: TrackSet, static_visible: np.ndarray,
     def fixed(f: float) -> np.ndarray:
         return errors(float(f), False)[0]
 
-    e2 = np.stack(list(mapper(fixed, list(grid))))  # [G, M]
+    def fixed_all(focals) -> np.ndarray:
+        """Squared errors [len(focals), M] of the focals held fixed, through mapper."""
+        return np.stack(list(mapper(fixed, list(focals))))
+
+    e2 = fixed_all(grid)  # [G, M]
     scores = truncated_scores(e2, opts.truncation_px)
     # most candidates without a reconstruction (pure rotation, too little parallax): the
     # few that got one are not evidence about the focal
     if np.isfinite(scores).sum() < opts.min_ok_fraction * grid.size:
         return FocalSearchResult(float("nan"), grid, scores, -1, False)
     if opts.midpoint_candidates:
-        grid, e2 = _add_midpoints(grid, e2, int(np.nanargmin(scores)),
-                                  lambda fs: np.stack(list(mapper(fixed, fs))))
+        grid, e2 = _add_midpoints(grid, e2, int(np.nanargmin(scores)), fixed_all)
         scores = truncated_scores(e2, opts.truncation_px)
     k = int(np.nanargmin(scores))
     focal, refined = float(grid[k]), False

@@ -50,17 +50,15 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
                  chunksize: int = 1) -> Iterator[Any]:
     """fn(item) for each item, in order, from up to `workers` forked processes.
 
-    Serial (in this process) when workers <= 1, for a single item, inside a worker, or
-    where fork is unavailable. fn may be a closure: the workers inherit it by fork, only
-    the results are pickled. Results are yielded as they come, in the order of items.
+    Serial (in this process) when workers <= 1, for a single item, inside a worker, while
+    another map runs, or where fork is unavailable. fn may be a closure: the workers
+    inherit it by fork, only the results are pickled. Results are yielded as they come, in
+    the order of items.
     """
     global _job, _items
-    if (workers <= 1 or len(items) <= 1 or _in_worker
+    # _job set: another map of this process is running (from another thread)
+    if (workers <= 1 or len(items) <= 1 or _in_worker or _job is not None
             or "fork" not in multiprocessing.get_all_start_methods()):
-        for item in items:
-            yield fn(item)
-        return
-    if _job is not None:  # nested maps from threads of one process: keep it simple
         for item in items:
             yield fn(item)
         return
