@@ -42,6 +42,7 @@ if __package__ in (None, ""):  # run as a script: make the project root importab
 
 from benchmarks.common import Column, format_table, run_info, write_json  # noqa: E402
 from metrics.tracking import tapvid_metrics  # noqa: E402
+from runtime.gain import compensate_frames  # noqa: E402
 from runtime.lk_refine import RefineOptions  # noqa: E402
 
 __all__ = ["LKOptions", "lk_track", "eval_synthetic", "eval_badja", "eval_mgtv", "speed", "main"]
@@ -68,6 +69,7 @@ class LKOptions:
     sticky: bool = True  # True: a point that fails the check once stays lost (not updated)
     iterations: int = 30
     epsilon: float = 0.01
+    gain_compensation: bool = True  # frames rescaled to their predecessor's brightness
 
 
 def _lk_pass(
@@ -120,6 +122,8 @@ def lk_track(
     when backward is True, else they hold the query position and are marked not visible."""
     opt = options or LKOptions()
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+    if opt.gain_compensation:
+        gray = compensate_frames(gray)
     query_t = np.round(queries[:, 0]).astype(np.int64)
     tracks, visible = _lk_pass(gray, query_t, queries[:, 1:3], opt)
     T = len(gray)

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .gain import compensate_frames
+
 __all__ = ["RefineOptions", "gate_px", "refine_step", "refine_tracks"]
 
 
@@ -94,11 +96,12 @@ def _refine_forward(gray: list[np.ndarray], net: np.ndarray, visible: np.ndarray
 
 def refine_tracks(frames: np.ndarray | list[np.ndarray], tracks: np.ndarray,
                   visible: np.ndarray, query_frame: np.ndarray, model_size: tuple[int, int],
-                  options: RefineOptions | None = None) -> np.ndarray:
+                  options: RefineOptions | None = None, *,
+                  gain_compensation: bool = True) -> np.ndarray:
     """Refined tracks [N, T, 2] (input pixels) of tracks [N, T, 2] with visible [N, T] and
     query_frame [N], on frames [T, H, W, 3] uint8 RGB or T grey [H, W] uint8 images at the
     input resolution; model_size (w, h): the tracker's input size (the gate is in its
-    pixels).
+    pixels); gain_compensation: LK sees the frames rescaled as in `runtime.gain`.
     The query frame itself and invisible frames keep the network's positions."""
     opts = options or RefineOptions()
     tracks = np.asarray(tracks, np.float32)
@@ -111,6 +114,8 @@ def refine_tracks(frames: np.ndarray | list[np.ndarray], tracks: np.ndarray,
             for f in frames]
     if len(gray) != tracks.shape[1]:
         raise ValueError(f"{len(gray)} frames for tracks of {tracks.shape[1]} frames")
+    if gain_compensation:
+        gray = compensate_frames(gray)
     H, W = gray[0].shape
     gate = gate_px(opts, (W, H), model_size)
     net = tracks.transpose(1, 0, 2)  # [T, N, 2]

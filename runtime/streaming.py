@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .gain import GainCompensation, apply_gain
 from .lk_refine import RefineOptions, gate_px, refine_step
 from .queries import QueryGrid, sample_queries
 from .windows import TrackerBackend, lk_seed, model_to_image, window_starts
@@ -39,6 +40,8 @@ class StreamOptions:
     max_live_factor: float = 1.5  # never more than this x num_tracks live tracks
     dead_after: int = 8  # frames in a row not visible before a track is retired
     visibility_threshold: float = 0.5
+    #: rescale the frames LK sees to the previous frame's brightness (`runtime.gain`)
+    gain_compensation: bool = True
 
     def __post_init__(self) -> None:
         if self.num_tracks < 1:
@@ -134,12 +137,13 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
     gray: dict[int, np.ndarray] = {}
     gray_in: dict[int, np.ndarray] = {}  # input-size grey frames, for refine
     store: _TrackStore | None = None
+    gain = GainCompensation() if options.gain_compensation else None
     read = done = 0
     refined_upto = 0  # frames [0, refined_upto) hold final refined positions
     starts = window_starts(num_frames, S, stride)
     for k, start in enumerate(starts):
         end = min(start + S, num_frames)
-        new_frames = []
+        new_frames, new_gains = [], []
         while read < end:
             frame = next(it, None)
             if frame is None:
@@ -152,13 +156,19 @@ def track_stream(frames: Iterable[np.ndarray], num_frames: int, backend: Tracker
             small = _to_model_frame(frame, size)
             if on_frame is not None:
                 on_frame(read, frame, small)
-            gray[read] = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+            grey = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+            factor = gain.update(grey) if gain is not None else 1.0
+            gray[read] = apply_gain(grey, factor)
             if refine is not None:
-                gray_in[read] = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+                gray_in[read] = apply_gain(
+                    cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY), factor)
             new_frames.append(small)
+            new_gains.append(factor)
             read += 1
         if new_frames:
             x = np.stack(new_frames).astype(np.float32).transpose(0, 3, 1, 2) / 255.0
+            if use_lk:  # the classical backend's "features" are its grey frames
+                x *= np.asarray(new_gains, np.float32)[:, None, None, None]
             for t, f in zip(range(read - len(new_frames), read), backend.encode(x), strict=True):
                 fmaps[t] = f
         for t in [t for t in fmaps if t < start]:
