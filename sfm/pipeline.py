@@ -376,10 +376,10 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
 
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
     rejected = np.zeros(N, bool)  # tracks dropped after BA (see _reject_tracks)
-    # the state after the last pass that got through BA: a recalibration pass whose
-    # positioning collapses (cat.mp4, at a refined focal 6 % from the first) keeps it
-    # rather than ending rotation-only
-    previous: tuple | None = None
+    # the state after each pass that got through BA: a recalibration pass whose
+    # positioning collapses (cat.mp4, at a refined focal 6 % from the first) keeps the
+    # previous one rather than ending rotation-only, and stage 7 keeps the better of them
+    passes_done: list[tuple] = []
     for calibration_pass in range(max(passes, 1)):
         static = static & ~rejected[:, None]
         stats["calibration_passes"] = calibration_pass + 1
@@ -434,9 +434,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             try:
                 pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
             except PositioningCollapsed as err:
-                if previous is not None:
+                if passes_done:
                     (R, t, camera, rejected, graph, root, R_averaged,
-                     camera_averaged) = _keep_previous_pass(previous, stats, str(err))
+                     camera_averaged) = _keep_previous_pass(passes_done[-1], stats, str(err))
                     break
                 # the translation is not observable after all: the rotation-only result,
                 # flagged, rather than a failure or an invented path
@@ -498,7 +498,8 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                     "num_evaluations": ba.num_evaluations, "solve_time_s": ba.solve_time_s,
                     "num_observations": int(ba.obs_inlier.sum()), "message": ba.status}
 
-        previous = (R, t, camera, rejected.copy(), graph, root, R_averaged, camera_averaged)
+        passes_done.append((R, t, camera, rejected.copy(), graph, root, R_averaged,
+                            camera_averaged))
         # a focal that BA moved far from the self-calibration: redo stages 2-6 with it
         f_start = stats.get("self_calibration", {}).get("focal_px", camera.fx)
         if calibration_pass > 0 or "bundle_adjustment" in run.skip or (
@@ -506,6 +507,21 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             break
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
         camera = Camera(W, H, camera.fx, camera.fy, camera.cx, camera.cy)
+
+    # 7. final triangulation of every static track, for each pass that got through BA
+    with run.stage("final_triangulation"):
+        finals = [triangulate_all(ts, static & ~state[3][:, None], state[0], state[1],
+                                  state[2], opts) for state in passes_done]
+        best = _best_pass(finals)
+        if best != len(finals) - 1:
+            # a recalibration pass that restarts at the refined focal can lose frames the
+            # first pass's BA kept at that same focal (a rotation-heavy clip: 41/48 frames
+            # and 88 points against 48/48 and 224): it refines nothing then
+            (R, t, camera, rejected, graph, root, R_averaged,
+             camera_averaged) = _keep_previous_pass(
+                passes_done[best], stats, "it registered fewer frames than the first "
+                f"({int(finals[-1][1].sum())} against {int(finals[best][1].sum())})")
+        tri, registered, obs_inlier, point_err = finals[best]
 
     fov = float(np.degrees(2.0 * np.arctan2(0.5 * W, camera.fx)))
     if focal_source == "self_calibrated" and not fov >= opts.min_credible_fov_deg:
@@ -517,11 +533,6 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
             "view): the tracks constrain neither the focal nor the translation")
         return _rotation_result(ts, static, camera_averaged, focal_source, given, R_averaged,
                                 graph, run, stats, opts, refine=False)
-
-    # 7. final triangulation of every static track
-    with run.stage("final_triangulation"):
-        tri, registered, obs_inlier, point_err = triangulate_all(
-            ts, static & ~rejected[:, None], R, t, camera, opts)
 
     cam_from_world = np.full((T, 4, 4), np.nan)
     cam_from_world[registered] = poses_from_rt(R[registered], t[registered])
@@ -574,6 +585,12 @@ def triangulate_all(ts: TrackSet, usable: np.ndarray, R: np.ndarray, t: np.ndarr
     with np.errstate(invalid="ignore", divide="ignore"):
         point_err = np.where(err_cnt > 0, err_sum / err_cnt, np.nan)
     return tri, registered, obs_inlier, point_err
+
+
+def _best_pass(finals: list[tuple]) -> int:
+    """Index of the calibration pass whose final triangulation (`triangulate_all` results)
+    registers the most frames; the latest on a tie."""
+    return max((int(f[1].sum()), i) for i, f in enumerate(finals))[1]
 
 
 def _keep_previous_pass(previous: tuple, stats: dict, reason: str) -> tuple:

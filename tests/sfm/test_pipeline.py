@@ -215,3 +215,32 @@ def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch):
     assert rec.stats["recalibration_failed"] == "collapsed for the test"
     assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
     np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
+
+
+def test_a_recalibration_pass_that_loses_frames_keeps_the_first_pass(monkeypatch):
+    import sfm.pipeline as pipeline
+
+    clip = make_synthetic_clip(4, num_frames=24, num_tracks=300, motion="sideways")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=4)
+    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view")
+    first = _run(clip, labels=labels, tracks=xy,
+                 options=PipelineOptions(max_calibration_passes=1,
+                                         self_calibration_method="two_view"))
+    position, calls = pipeline._position, []
+
+    def lose_frames_on_the_second(R, K, obs, N, root, gp_opts):
+        calls.append(1)
+        pos, R, obs = position(R, K, obs, N, root, gp_opts)
+        if len(calls) == 2:  # the second pass positions only the first 16 frames
+            pos.t[16:] = np.nan
+        return pos, R, obs
+
+    monkeypatch.setattr(pipeline, "_position", lose_frames_on_the_second)
+    rec = _run(clip, labels=labels, tracks=xy, options=opts)
+    assert len(calls) == 2 and rec.stats["calibration_passes"] == 2
+    assert rec.status == "ok" and rec.registered.all()
+    assert "registered fewer frames than the first (16 against 24)" in rec.stats[
+        "recalibration_failed"]
+    assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
+    np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
