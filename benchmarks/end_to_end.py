@@ -15,7 +15,9 @@ Variants with identical options are run once. A missing model (depth / segmentat
 makes a row "n/a (model missing)"; any other exception makes a failed row with the error.
 
 Reported per clip and per group: ATE, RPE trans / rot (Sim(3), `metrics.pose_metrics`),
-registered fraction, failure (< 80 % registered), wall time; for static-camera clips the
+registered fraction, failure (< 80 % registered), wall time, the runtime's depth agreement
+(median correlation of the SfM's and the depth network's log depth; <= 0 is flagged by
+`datap-run`); for static-camera clips the
 camera-centre spread relative to the scene depth; for DAVIS and in-the-wild clips success,
 the dynamic precision against the DAVIS masks and a preview picture (docs/images/e2e_*.png).
 """
@@ -351,7 +353,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
                focal_px=result.intrinsics[0],
                tracks_dynamic=int(result.is_dynamic.sum()), tracks=int(len(result.is_dynamic)),
                segmentation=result.info.get("segmentation"),
-               sfm_time_s=result.info.get("sfm_timings_s"))
+               sfm_time_s=result.info.get("sfm_timings_s"),
+               depth_agreement=result.info.get("depth_agreement"))
     if "segmentation_fallback" in result.info:
         row["note"] = "segmentation: epipolar (learned head missing)"
     reg = np.flatnonzero(result.registered)
@@ -610,7 +613,8 @@ CLIP_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
     ("registered", "registered", ""), ("ate", "ATE", ".4f"), ("ate_pct", "ATE %", ".2f"),
     ("rpe_trans", "RPE trans", ".4f"), ("rpe_rot_deg", "RPE rot (deg)", ".3f"),
-    ("failed_str", "failed", ""), ("wall_s", "wall (s)", ".1f"), ("note", "note", ""),
+    ("failed_str", "failed", ""), ("depth_agreement", "depth agreement", "+.2f"),
+    ("wall_s", "wall (s)", ".1f"), ("note", "note", ""),
 )
 STATIC_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
@@ -623,7 +627,8 @@ REAL_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
     ("registered", "registered", ""), ("success_str", "success", ""),
     ("dyn_precision", "dynamic precision", ".3f"), ("tracks_dynamic", "dynamic tracks", ""),
-    ("wall_s", "wall (s)", ".1f"), ("preview", "preview", ""), ("note", "note", ""),
+    ("depth_agreement", "depth agreement", "+.2f"), ("wall_s", "wall (s)", ".1f"),
+    ("preview", "preview", ""), ("note", "note", ""),
 )
 AGGREGATE_COLUMNS: tuple[Column, ...] = (
     ("group", "group", ""), ("variant", "method", ""), ("clips", "clips", ""),

@@ -38,6 +38,10 @@ class UserError(Exception):
     """A problem with the user's input: reported as one line, exit code 2."""
 
 
+#: depth_agreement at or below this flags a run (`runtime.scene_fusion.depth_agreement`)
+SUSPECT_DEPTH_AGREEMENT = 0.0
+
+
 def _parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     try:
         values = tuple(float(v) for v in text.split(","))
@@ -58,6 +62,13 @@ def _print_summary(result, out: Path) -> None:
     print(f"time: {times}")
     if result.status != "ok":
         print(f"note: {result.message}")
+    agreement = s.get("depth_agreement")
+    if agreement is not None and agreement <= SUSPECT_DEPTH_AGREEMENT:
+        print(f"warning: the reconstruction's near-far order disagrees with the depth network "
+              f"(median correlation {agreement:+.2f}): the camera path is probably wrong")
+    if s.get("static_cloud") == "sfm_points":
+        print("note: no frame's depth fits the reconstruction; the static cloud is the "
+              "triangulated tracks only")
     print(f"outputs in {out}")
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -33,7 +33,13 @@ from .fusion import FusionOptions
 from .lk_backend import LkTracker
 from .lk_refine import RefineOptions
 from .results import Result
-from .scene_fusion import FusionInputs, fuse_inputs, fusion_passes, mask_radius_for
+from .scene_fusion import (
+    FusionInputs,
+    fuse_inputs,
+    fusion_passes,
+    inputs_depth_agreement,
+    mask_radius_for,
+)
 from .sessions import ModelsMissingError, OnnxTracker
 from .static_camera import StaticCameraOptions, detect_static_camera
 from .streaming import StreamOptions, track_stream
@@ -412,4 +418,14 @@ class Pipeline:
             cloud, aligned, fit = fuse_inputs(inputs, self.options.fusion,
                                               progress=bar.update, workers=self._workers())
         info["depth_aligned_frames"] = int(np.isfinite(fit[:, 0]).sum())
+        agreement = inputs_depth_agreement(inputs)
+        scored = agreement[np.isfinite(agreement)]
+        info["depth_agreement"] = round(float(np.median(scored)), 3) if scored.size else None
+        if len(cloud.static_points) == 0 and rec.point_inlier.any():
+            # no frame's depth fits the SfM points (the depth or the reconstruction is
+            # wrong; see depth_agreement): the static cloud is the triangulated tracks,
+            # as without depth, rather than empty
+            info["static_cloud"] = "sfm_points"
+            cloud = replace(cloud, static_points=rec.points[rec.point_inlier],
+                            static_colors=np.full((int(rec.point_inlier.sum()), 3), 0.6))
         return (*cloud.combined(), aligned)

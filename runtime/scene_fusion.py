@@ -48,8 +48,8 @@ from .fusion import (
 from .photometric_depth import refine_depth_photometric
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
-           "DEPTH_DIR", "align_frame_depths", "aligned_sigma", "frame_points", "dynamic_masks",
-           "fuse_scene", "fuse_inputs", "fusion_passes",
+           "DEPTH_DIR", "align_frame_depths", "aligned_sigma", "depth_agreement", "frame_points",
+           "inputs_depth_agreement", "dynamic_masks", "fuse_scene", "fuse_inputs", "fusion_passes",
            "mask_radius_for", "save_fusion_inputs", "load_fusion_inputs", "save_depth_maps"]
 
 MIN_ALIGN_POINTS = 8  # static points a frame needs for its scale and shift
@@ -121,6 +121,31 @@ def aligned_sigma(aligned: np.ndarray, xy: np.ndarray, z: np.ndarray, fit: np.nd
         return np.full(aligned.shape, plain)
     _, confidence = correct_depth_with_confidence(aligned, xy, z, correction)
     return np.sqrt(confidence * fit[3] ** 2 + (1 - confidence) * plain ** 2)
+
+
+def depth_agreement(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
+                    static_points: np.ndarray, point_ok: np.ndarray,
+                    cam_from_world: np.ndarray) -> np.ndarray:
+    """Per frame [T], the correlation of log depth between the SfM's static points and the
+    depth maps under them (NaN with fewer than MIN_ALIGN_POINTS points); arguments as in
+    `align_frame_depths`.
+
+    A monocular network orders near and far well even where its scale is off, so a
+    reconstruction whose depth order runs against it is suspect: on the 17 generated
+    end-to-end clips reconstructed in the eleventh session, the three with the worst
+    camera paths (4.5-21 % ATE) scored -0.74 to -0.07, every other +0.27 or more."""
+    T = depths.shape[0]
+    out = np.full(T, np.nan)
+    for t in range(T):
+        xy, z = frame_points(tracks, visible, static_points, point_ok, cam_from_world, t)
+        d = sample_nearest(depths[t], xy) if len(z) else np.zeros(0)
+        ok = np.isfinite(d) & (d > 0)
+        if ok.sum() < MIN_ALIGN_POINTS:
+            continue
+        a, b = np.log(z[ok]), np.log(d[ok])
+        if a.std() > 0 and b.std() > 0:
+            out[t] = float(np.corrcoef(a, b)[0, 1])
+    return out
 
 
 def align_frame_depths(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
@@ -257,6 +282,21 @@ def fusion_passes(options: FusionOptions) -> int:
     return 1 + int(options.dynamic) + int(options.photometric is not None)
 
 
+def _cameras_and_static_points(inputs: FusionInputs) -> tuple[np.ndarray, np.ndarray]:
+    """cam_from_world [T, 4, 4] (NaN rows: not registered) and the trusted static points [N]."""
+    cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
+    ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
+    cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
+    return cam_from_world, inputs.point_ok & ~inputs.is_dynamic
+
+
+def inputs_depth_agreement(inputs: FusionInputs) -> np.ndarray:
+    """`depth_agreement` [T] of the fusion inputs' (unaligned) depth with their SfM points."""
+    cam_from_world, static_ok = _cameras_and_static_points(inputs)
+    return depth_agreement(inputs.depth, inputs.tracks, inputs.visible, inputs.sfm_points,
+                           static_ok, cam_from_world)
+
+
 def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                 progress: Progress | None = None, workers: int = 1
                 ) -> tuple[SceneCloud, np.ndarray, np.ndarray]:
@@ -264,10 +304,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
     `align_frame_depths`). options.mask_radius_px overrides the saved radius; workers:
     processes for the alignment and the plane sweep (same result)."""
     options = options or FusionOptions()
-    cam_from_world = np.full_like(inputs.world_from_cam, np.nan)
-    ok = np.all(np.isfinite(inputs.world_from_cam), axis=(1, 2)) & inputs.registered
-    cam_from_world[ok] = np.linalg.inv(inputs.world_from_cam[ok])
-    static_ok = inputs.point_ok & ~inputs.is_dynamic
+    cam_from_world, static_ok = _cameras_and_static_points(inputs)
+    ok = np.all(np.isfinite(cam_from_world), axis=(1, 2))
     aligned, fit = align_frame_depths(inputs.depth, inputs.tracks,
                                       inputs.visible, inputs.sfm_points,
                                       static_ok, cam_from_world,

@@ -135,3 +135,28 @@ def test_network_tracks_are_refined_by_lk_unless_turned_off(easy_clip):
     assert both.sum() > 500
     moved = np.linalg.norm(sharp.tracks - raw.tracks, axis=-1)[both]
     assert 0.05 < np.median(moved) < 2.0  # sub-pixel corrections, not different tracks
+
+
+class _InvertedDepth:
+    """A depth 'network' that puts near things far: no frame can be aligned to the SfM."""
+
+    name, space = "inverted", "depth"
+
+    def __init__(self, clip):
+        self.depth = {i: 1.0 / d for i, d in enumerate(clip.depth)}
+        self.frames = {f.tobytes(): i for i, f in enumerate(clip.frames)}
+
+    def predict(self, frame):
+        return self.depth[self.frames[frame.tobytes()]].astype(np.float32)
+
+
+def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_clip):
+    clip = easy_clip
+    options = PipelineOptions(tracker="lk", segmentation="epipolar", num_tracks=400)
+    result = Pipeline(options, depth=_InvertedDepth(clip)).run(clip.frames, fps=clip.fps,
+                                                               progress=False)
+    s = result.summary()
+    assert result.status == "ok" and s["depth_agreement"] < -0.5
+    assert s["static_cloud"] == "sfm_points" and s["depth_aligned_frames"] == 0
+    static = result.frame_index < 0
+    assert 0 < static.sum() == int(np.isfinite(result.points[static]).all(1).sum())

@@ -14,8 +14,10 @@ from runtime.scene_fusion import (
     FusionInputsMissing,
     align_frame_depths,
     aligned_sigma,
+    depth_agreement,
     dynamic_masks,
     fuse_inputs,
+    inputs_depth_agreement,
     load_fusion_inputs,
     mask_radius_for,
     save_fusion_inputs,
@@ -176,3 +178,17 @@ def test_the_aligned_depths_uncertainty_grows_away_from_the_points():
     assert sigma[24, 62] == pytest.approx(0.08, abs=0.005)  # far from every point
     plain = aligned_sigma(depth, xy, np.full(len(xy), 2.0), fit, None)
     np.testing.assert_array_equal(plain, 0.08)
+
+
+def test_depth_agreement_is_the_log_depth_correlation(clip):
+    rel, _ = _affine(clip.depth)
+    inputs = _inputs(clip, np.exp(2.0 * np.log(clip.depth) + 1.0))  # same order, other scale
+    cam_from_world = np.linalg.inv(clip.world_from_cam)
+    np.testing.assert_allclose(inputs_depth_agreement(inputs), 1.0, atol=0.02)
+    args = (inputs.tracks, clip.visible, inputs.sfm_points, inputs.point_ok, cam_from_world)
+    np.testing.assert_allclose(depth_agreement(1.0 / clip.depth, *args), -1.0, atol=0.02)
+    affine = depth_agreement(rel, *args)  # a shift bends the log: still clearly positive
+    assert np.all(affine > 0.8)
+    few = inputs.point_ok & (np.arange(len(inputs.point_ok)) < 20)  # under 8 points a frame
+    assert np.isnan(depth_agreement(clip.depth, inputs.tracks, clip.visible,
+                                    inputs.sfm_points, few, cam_from_world)).any()
