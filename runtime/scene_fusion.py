@@ -131,9 +131,11 @@ def depth_agreement(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
     `align_frame_depths`.
 
     A monocular network orders near and far well even where its scale is off, so a
-    reconstruction whose depth order runs against it is suspect: on the 17 generated
-    end-to-end clips reconstructed in the eleventh session, the three with the worst
-    camera paths (4.5-21 % ATE) scored -0.74 to -0.07, every other +0.27 or more."""
+    reconstruction whose depth order runs against it is suspect: of the 18 generated
+    end-to-end clips reconstructed in the eleventh session, the three that scored below zero
+    (-0.74, -0.31, -0.07) had wrong paths (10.6, 4.5, 20.8 % ATE); the others scored +0.27 or
+    more, though that includes wrong paths too (6-10 % ATE). The built-in network is weaker
+    on real video, so a low score there may be the depth's fault."""
     T = depths.shape[0]
     out = np.full(T, np.nan)
     for t in range(T):
