@@ -38,12 +38,6 @@ class UserError(Exception):
     """A problem with the user's input: reported as one line, exit code 2."""
 
 
-#: depth_agreement at or below this flags a run (`runtime.scene_fusion.depth_agreement`):
-#: on 18 generated reconstructions it flags 2, both wrong paths (4.5 and 10.6 % ATE); the
-#: built-in network is weaker on real video (KITTI 06, a right path, scores -0.00)
-SUSPECT_DEPTH_AGREEMENT = -0.2
-
-
 def _parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     try:
         values = tuple(float(v) for v in text.split(","))
@@ -65,7 +59,7 @@ def _print_summary(result, out: Path) -> None:
     if result.status != "ok":
         print(f"note: {result.message}")
     agreement = s.get("depth_agreement")
-    if agreement is not None and agreement <= SUSPECT_DEPTH_AGREEMENT:
+    if result.depth_suspect:
         print(f"warning: the reconstruction's near-far order disagrees with the depth network "
               f"(median correlation {agreement:+.2f}): one of them is wrong; check the camera "
               "path in preview.png")

@@ -27,10 +27,12 @@ def draw_tracks(frame: np.ndarray, points: np.ndarray, dynamic_prob: np.ndarray,
 
 
 def draw_trajectory_top_view(world_from_cam: np.ndarray, size_px: int,
-                             points_world: np.ndarray | None = None) -> np.ndarray:
+                             points_world: np.ndarray | None = None,
+                             warning: str | None = None) -> np.ndarray:
     """Top view [S, S, 3] uint8 RGB of camera centres (world x right, z up the picture,
     OpenCV world with y down) from poses [T, 4, 4] (NaN rows = not registered), with
-    optional static points [M, 3] in grey. Start is a circle, end a square."""
+    optional static points [M, 3] in grey and a warning line in red at the bottom. Start
+    is a circle, end a square."""
     canvas = np.full((size_px, size_px, 3), 250, np.uint8)
     centres = world_from_cam[:, :3, 3]
     valid = np.all(np.isfinite(centres), axis=1)
@@ -66,13 +68,17 @@ def draw_trajectory_top_view(world_from_cam: np.ndarray, size_px: int,
                   tuple(int(v) + 4 for v in path[-1]), (200, 0, 0), -1)
     label = f"{int(valid.sum())}/{len(valid)} frames registered, top view (x, z)"
     cv2.putText(canvas, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    if warning:
+        cv2.putText(canvas, warning, (6, size_px - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (200, 0, 0), 1, cv2.LINE_AA)
     return canvas
 
 
 def preview_image(frame: np.ndarray, points: np.ndarray, dynamic_prob: np.ndarray,
-                  world_from_cam: np.ndarray,
-                  points_world: np.ndarray | None = None) -> np.ndarray:
-    """Tracks on a frame [H, W, 3] beside the top view, same height: [H, W + H, 3] RGB."""
+                  world_from_cam: np.ndarray, points_world: np.ndarray | None = None,
+                  warning: str | None = None) -> np.ndarray:
+    """Tracks on a frame [H, W, 3] beside the top view (with an optional warning), same
+    height: [H, W + H, 3] RGB."""
     left = draw_tracks(frame, points, dynamic_prob)
-    right = draw_trajectory_top_view(world_from_cam, frame.shape[0], points_world)
+    right = draw_trajectory_top_view(world_from_cam, frame.shape[0], points_world, warning)
     return np.concatenate([left, right], axis=1)

@@ -24,6 +24,7 @@ from sfm.tum import write_tum
 from .fusion import write_ply
 from .outputs import atomic_output_dir
 from .preview import draw_tracks, preview_image
+from .scene_fusion import SUSPECT_DEPTH_AGREEMENT
 
 __all__ = ["Result", "write_tracks_video"]
 
@@ -117,6 +118,13 @@ class Result:
                                    self.visible, self.dynamic, self.image_size, self.fps)
         return out_dir
 
+    @property
+    def depth_suspect(self) -> bool:
+        """Whether the reconstruction's depth order runs against the depth network's
+        (`runtime.scene_fusion.depth_agreement` at or below SUSPECT_DEPTH_AGREEMENT)."""
+        agreement = self.info.get("depth_agreement")
+        return agreement is not None and agreement <= SUSPECT_DEPTH_AGREEMENT
+
     def preview(self) -> np.ndarray:
         """[H, W + H, 3] uint8 RGB: the middle frame with its tracks coloured static (green)
         to dynamic (red), beside the camera path and static points seen from above."""
@@ -127,8 +135,9 @@ class Result:
         static_cloud = self.points[self.frame_index < 0]
         if len(static_cloud) > 20000:  # the top view needs a sketch, not every point
             static_cloud = static_cloud[:: len(static_cloud) // 20000 + 1]
+        warning = "depth order disagrees: check this path" if self.depth_suspect else None
         return preview_image(self.preview_frame, self.tracks[shown, mid],
-                             self.dynamic[shown], self.world_from_cam, static_cloud)
+                             self.dynamic[shown], self.world_from_cam, static_cloud, warning)
 
 
 def write_tracks_video(path: Path, frames: np.ndarray, tracks: np.ndarray,

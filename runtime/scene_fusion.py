@@ -48,8 +48,9 @@ from .fusion import (
 from .photometric_depth import refine_depth_photometric
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
-           "DEPTH_DIR", "align_frame_depths", "aligned_sigma", "depth_agreement", "frame_points",
-           "inputs_depth_agreement", "dynamic_masks", "fuse_scene", "fuse_inputs", "fusion_passes",
+           "DEPTH_DIR", "SUSPECT_DEPTH_AGREEMENT", "align_frame_depths", "aligned_sigma",
+           "depth_agreement", "frame_points", "inputs_depth_agreement", "dynamic_masks",
+           "fuse_scene", "fuse_inputs", "fusion_passes",
            "mask_radius_for", "save_fusion_inputs", "load_fusion_inputs", "save_depth_maps"]
 
 MIN_ALIGN_POINTS = 8  # static points a frame needs for its scale and shift
@@ -121,6 +122,12 @@ def aligned_sigma(aligned: np.ndarray, xy: np.ndarray, z: np.ndarray, fit: np.nd
         return np.full(aligned.shape, plain)
     _, confidence = correct_depth_with_confidence(aligned, xy, z, correction)
     return np.sqrt(confidence * fit[3] ** 2 + (1 - confidence) * plain ** 2)
+
+
+#: a run whose median `depth_agreement` is at or below this is flagged: on 18 generated
+#: reconstructions it flags 2, both wrong paths (4.5 and 10.6 % ATE); the built-in network
+#: is weaker on real video (KITTI 06, a right path, scores -0.00)
+SUSPECT_DEPTH_AGREEMENT = -0.2
 
 
 def depth_agreement(depths: np.ndarray, tracks: np.ndarray, visible: np.ndarray,

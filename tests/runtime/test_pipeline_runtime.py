@@ -150,7 +150,8 @@ class _InvertedDepth:
         return self.depth[self.frames[frame.tobytes()]].astype(np.float32)
 
 
-def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_clip):
+def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_clip,
+                                                                        easy_result):
     clip = easy_clip
     options = PipelineOptions(tracker="lk", segmentation="epipolar", num_tracks=400)
     result = Pipeline(options, depth=_InvertedDepth(clip)).run(clip.frames, fps=clip.fps,
@@ -160,3 +161,4 @@ def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_cli
     assert s["static_cloud"] == "sfm_points" and s["depth_aligned_frames"] == 0
     static = result.frame_index < 0
     assert 0 < static.sum() == int(np.isfinite(result.points[static]).all(1).sum())
+    assert not easy_result.depth_suspect  # no depth: nothing to disagree with
