@@ -187,7 +187,11 @@ def test_too_few_registered_frames_end_as_rotation_only():
     assert rotation_angle_deg(rel_est.T @ rel_gt) < 0.1
 
 
-def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch):
+@pytest.mark.parametrize("second_pass, reason", [
+    ("collapses", "collapsed for the test"),
+    ("loses_frames", "it registered fewer frames than the first (16 against 24)"),
+])
+def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch, second_pass, reason):
     import sfm.pipeline as pipeline
     from sfm.errors import PositioningCollapsed
 
@@ -202,45 +206,19 @@ def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch):
                                          self_calibration_method="two_view"))
     position, calls = pipeline._position, []
 
-    def collapse_second(*args, **kwargs):
+    def spoil_the_second(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 2:
+        if len(calls) == 2 and second_pass == "collapses":
             raise PositioningCollapsed("collapsed for the test")
-        return position(*args, **kwargs)
-
-    monkeypatch.setattr(pipeline, "_position", collapse_second)
-    rec = _run(clip, labels=labels, tracks=xy, options=opts)
-    assert len(calls) == 2 and rec.stats["calibration_passes"] == 2
-    assert rec.status == "ok" and rec.registered.all()
-    assert rec.stats["recalibration_failed"] == "collapsed for the test"
-    assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
-    np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
-
-
-def test_a_recalibration_pass_that_loses_frames_keeps_the_first_pass(monkeypatch):
-    import sfm.pipeline as pipeline
-
-    clip = make_synthetic_clip(4, num_frames=24, num_tracks=300, motion="sideways")
-    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
-                                   seed=4)
-    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view")
-    first = _run(clip, labels=labels, tracks=xy,
-                 options=PipelineOptions(max_calibration_passes=1,
-                                         self_calibration_method="two_view"))
-    position, calls = pipeline._position, []
-
-    def lose_frames_on_the_second(R, K, obs, N, root, gp_opts):
-        calls.append(1)
-        pos, R, obs = position(R, K, obs, N, root, gp_opts)
+        pos, R, obs = position(*args, **kwargs)
         if len(calls) == 2:  # the second pass positions only the first 16 frames
             pos.t[16:] = np.nan
         return pos, R, obs
 
-    monkeypatch.setattr(pipeline, "_position", lose_frames_on_the_second)
+    monkeypatch.setattr(pipeline, "_position", spoil_the_second)
     rec = _run(clip, labels=labels, tracks=xy, options=opts)
     assert len(calls) == 2 and rec.stats["calibration_passes"] == 2
     assert rec.status == "ok" and rec.registered.all()
-    assert "registered fewer frames than the first (16 against 24)" in rec.stats[
-        "recalibration_failed"]
+    assert rec.stats["recalibration_failed"] == reason
     assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
     np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
