@@ -294,9 +294,7 @@ class Pipeline:
                 work, depth_maps, tracks_work, stream, is_dynamic, rec, work_K, input_size,
                 work_size, info, progress)
         elif rec.status == "ok":  # no depth: the cloud is the triangulated static tracks
-            ok = rec.point_inlier
-            points = rec.points[ok]
-            colors = np.full((len(points), 3), 0.6)
+            points, colors = _triangulated_cloud(rec)
             frame_index = np.full(len(points), -1, np.int32)
         timings["fuse"] = time.perf_counter() - start
         # Back to input pixels (the frames may have been shrunk when read).
@@ -426,6 +424,13 @@ class Pipeline:
             # wrong; see depth_agreement): the static cloud is the triangulated tracks,
             # as without depth, rather than empty
             info["static_cloud"] = "sfm_points"
-            cloud = replace(cloud, static_points=rec.points[rec.point_inlier],
-                            static_colors=np.full((int(rec.point_inlier.sum()), 3), 0.6))
+            points, colors = _triangulated_cloud(rec)
+            cloud = replace(cloud, static_points=points, static_colors=colors)
         return (*cloud.combined(), aligned)
+
+
+def _triangulated_cloud(rec: sfm.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
+    """The static cloud without usable depth: the inlier triangulated tracks [M, 3], grey
+    colours [M, 3]."""
+    points = rec.points[rec.point_inlier]
+    return points, np.full((len(points), 3), 0.6)
