@@ -63,6 +63,11 @@ def _print_summary(result, out: Path) -> None:
         print(f"warning: the reconstruction's near-far order disagrees with the depth network "
               f"(median correlation {agreement:+.2f}): one of them is wrong; check the camera "
               "path in preview.png")
+    if s.get("focal_held_free_fov_deg"):
+        print(f"note: bundle adjustment took the focal to a "
+              f"{s['focal_held_free_fov_deg'][0]:.1f} deg view, outside the plausible range; "
+              "it is held at the self-calibration's estimate, which may be off (pass "
+              "--intrinsics if you know them)")
     if s.get("static_cloud") == "sfm_points":
         print("note: no frame's depth fits the reconstruction; the static cloud is the "
               "triangulated tracks only")

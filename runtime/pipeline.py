@@ -303,6 +303,9 @@ class Pipeline:
         info.update(source=name, segmentation=seg_mode, depth=getattr(depth, "name", "none"),
                     focal_source=rec.focal_source, sfm_timings_s=rec.timings_s,
                     work_size=list(work_size))
+        if rec.stats.get("focal_held"):  # BA's free focal left the plausible range
+            info["focal_held_free_fov_deg"] = [round(h["fov_deg"], 2)
+                                               for h in rec.stats["focal_held"]]
         return Result(image_size=tuple(input_size), fps=fps, world_from_cam=rec.world_from_cam,
                       registered=rec.registered, intrinsics=intrinsics, status=rec.status,
                       message=rec.message, tracks=tracks, visible=stream.visible,

@@ -488,6 +488,10 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                                    callback=lambda: run.report(0.5))
                 ba, ba_opts = _check_principal_point(ba, ba_obs, root, ba_opts, opts, stats,
                                                      lambda: run.report(0.5))
+                if focal_source == "self_calibrated":
+                    ba, ba_opts = _hold_runaway_focal(ba, (R, t, points, camera), ba_obs,
+                                                      root, ba_opts, opts, stats,
+                                                      lambda: run.report(0.5))
                 ba, dropped = _reject_tracks(ba, ba_obs, root, N, ba_opts, opts.track_rejection,
                                              lambda: run.report(0.5))
                 rejected |= dropped
@@ -745,6 +749,34 @@ def _check_principal_point(ba: BundleAdjustmentResult, obs: Observations, root: 
                 std[1], "xy" if weak.all() else ("x" if weak[0] else "y"))
     ba = bundle_adjust(ba.R, ba.t, ba.points, start, obs, root, new_opts, callback=callback)
     return ba, new_opts
+
+
+def _hold_runaway_focal(ba: BundleAdjustmentResult, start: tuple, obs: Observations,
+                        root: int, ba_opts: BundleAdjustmentOptions, opts: PipelineOptions,
+                        stats: dict, callback: Callable[[], None]
+                        ) -> tuple[BundleAdjustmentResult, BundleAdjustmentOptions]:
+    """BA again with the focal held at its start when the free focal left the focal
+    search's field-of-view range (start: the BA's initial R, t, points, camera).
+
+    On a slow sideways pan of 1,000 frames BA slid from the search's 885 px to 4,659 px
+    (true 610 px) along the flat focal valley, and the path went with it: ATE 7.6 % of the
+    extent, 0.63 % with the focal held at 885 px. A view narrower than
+    `min_credible_fov_deg` is left alone: the run ends rotation-only then (stage 7).
+    """
+    if not ba_opts.refine_focal:
+        return ba, ba_opts
+    fs = opts.focal_search
+    fov = float(np.degrees(2.0 * np.arctan2(0.5 * ba.camera.width, ba.camera.fx)))
+    if fov < opts.min_credible_fov_deg or fs.min_fov_deg <= fov <= fs.max_fov_deg:
+        return ba, ba_opts
+    R, t, points, camera = start
+    logger.info("BA took the focal from %.1f to %.1f px (a %.1f deg view, outside %g-%g): "
+                "held at %.1f px", camera.fx, ba.camera.fx, fov, fs.min_fov_deg,
+                fs.max_fov_deg, camera.fx)
+    stats.setdefault("focal_held", []).append(
+        {"start_px": float(camera.fx), "free_ba_px": float(ba.camera.fx), "fov_deg": fov})
+    held = replace(ba_opts, refine_focal=False)
+    return bundle_adjust(R, t, points, camera, obs, root, held, callback=callback), held
 
 
 def _reject_tracks(ba: BundleAdjustmentResult, obs: Observations, root: int, N: int,

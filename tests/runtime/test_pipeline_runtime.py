@@ -162,3 +162,24 @@ def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_cli
     static = result.frame_index < 0
     assert 0 < static.sum() == int(np.isfinite(result.points[static]).all(1).sum())
     assert not easy_result.depth_suspect  # no depth: nothing to disagree with
+
+
+def test_a_held_focal_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
+    # the SfM holds a focal that BA took out of the plausible range (sfm's own test makes
+    # it happen); here: that the run's summary and the CLI's note say so
+    import sfm
+    from runtime.cli import _print_summary
+
+    real = sfm.reconstruct
+
+    def holding(*args, **kwargs):
+        rec = real(*args, **kwargs)
+        rec.stats["focal_held"] = [{"start_px": rec.camera.fx, "free_ba_px": 4659.4,
+                                    "fov_deg": 7.8734}]
+        return rec
+
+    monkeypatch.setattr(sfm, "reconstruct", holding)
+    result = _lk_pipeline(fuse=False).run(easy_clip.frames[:16], fps=24, progress=False)
+    assert result.summary()["focal_held_free_fov_deg"] == [7.87]
+    _print_summary(result, tmp_path)
+    assert "a 7.9 deg view, outside the plausible range" in capsys.readouterr().out

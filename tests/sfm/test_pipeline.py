@@ -174,6 +174,27 @@ def test_a_focal_beyond_the_credible_field_of_view_ends_as_rotation_only():
     assert rec.status == "ok"
 
 
+def test_a_focal_that_leaves_the_search_range_in_ba_is_held():
+    # the noiseless orbit's exact focal is a 64 deg view; with the search limited to 70-115
+    # deg, BA's free focal (the exact one) lies outside that range: BA runs again with the
+    # focal held at the search's estimate
+    from sfm.focal_search import FocalSearchOptions
+
+    clip = make_synthetic_clip(0, num_frames=20, num_tracks=200, motion="orbit")
+    rec = _run(clip, options=PipelineOptions(
+        focal_search=FocalSearchOptions(min_fov_deg=70.0, max_fov_deg=115.0)))
+    assert rec.status == "ok" and rec.registered.all()
+    searched = rec.stats["self_calibration"]["focal_px"]
+    assert 2 * np.degrees(np.arctan2(clip.image_size[0] / 2, searched)) >= 70.0 - 1e-6
+    assert rec.camera.fx == pytest.approx(searched, rel=1e-12)
+    held = rec.stats["focal_held"][0]
+    assert held["start_px"] == pytest.approx(searched, rel=1e-12)
+    assert held["free_ba_px"] == pytest.approx(clip.K[0, 0], rel=1e-2)
+    assert rec.stats["calibration_passes"] == 1  # the focal did not move: no second pass
+    # inside the range nothing is held
+    assert "focal_held" not in _run(clip).stats
+
+
 def test_too_few_registered_frames_end_as_rotation_only():
     # every frame registers on the noiseless orbit; asking for more than all of them
     # exercises the fallback: rotations from rotation averaging, no invented path
