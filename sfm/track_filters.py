@@ -25,6 +25,12 @@ class TrackSelectionOptions:
     max_observations: int = 100_000
     #: each frame should see at least this many selected tracks
     min_tracks_per_frame: int = 60
+    #: the two caps above hold for clips of this many frames and longer; a shorter clip of
+    #: T frames may use reference_frames / T times as much (the caps bound BA's cost on long
+    #: clips; on a short one with many tracks, the longest-first cut keeps the long tracks of
+    #: mislabelled movers and drops static ones: 8,192 GT tracks on 119 frames, see
+    #: docs/benchmarks.md, twelfth session). 0: fixed caps
+    reference_frames: int = 300
 
 
 def select_tracks(
@@ -36,7 +42,8 @@ def select_tracks(
 
     Tracks rejected by the two-view checks (ratio below `min_pair_inlier_ratio`) go first;
     of the rest, the longest `max_tracks` are kept (fewer when their observations exceed
-    `max_observations`), then for every frame with fewer than
+    `max_observations`; both caps scaled up on clips shorter than `reference_frames`), then
+    for every frame with fewer than
     `min_tracks_per_frame` selected tracks the longest unselected tracks seen there are added.
 
     Args:
@@ -57,8 +64,10 @@ def select_tracks(
     order = np.argsort(-score, kind="stable")
     order = order[score[order] > 0]
     selected = np.zeros(usable.shape[0], bool)
-    n_keep = min(opts.max_tracks, int(np.searchsorted(np.cumsum(length[order]),
-                                                      opts.max_observations, side="right")))
+    scale = max(1.0, opts.reference_frames / usable.shape[1]) if usable.shape[1] else 1.0
+    n_keep = min(int(opts.max_tracks * scale),
+                 int(np.searchsorted(np.cumsum(length[order]), opts.max_observations * scale,
+                                     side="right")))
     selected[order[:max(n_keep, 1)]] = True
     per_frame = usable[selected].sum(axis=0)
     for frame in np.flatnonzero(per_frame < opts.min_tracks_per_frame):

@@ -12,7 +12,8 @@ def test_select_tracks_caps_and_covers_frames():
     ratio = np.ones(500)
     ratio[400:] = 0.1  # rejected by the two-view checks
     sel = select_tracks(usable, ratio, TrackSelectionOptions(max_tracks=100,
-                                                             min_tracks_per_frame=25))
+                                                             min_tracks_per_frame=25,
+                                                             reference_frames=0))
     assert not sel[400:].any()
     assert usable[sel, 19].sum() >= 25
     assert 100 <= sel.sum() <= 130
@@ -22,9 +23,16 @@ def test_select_tracks_caps_and_covers_frames():
 
 def test_select_tracks_caps_observations():
     usable = np.ones((300, 50), bool)
-    sel = select_tracks(usable, np.ones(300), TrackSelectionOptions(
-        max_tracks=200, max_observations=2000, min_tracks_per_frame=10))
+    fixed = TrackSelectionOptions(max_tracks=200, max_observations=2000,
+                                  min_tracks_per_frame=10, reference_frames=0)
+    sel = select_tracks(usable, np.ones(300), fixed)
     assert sel.sum() == 40  # 40 tracks x 50 frames fill the 2,000-observation budget
+    # caps that hold from 100 frames on: a 50-frame clip may use twice as much
+    scaled = TrackSelectionOptions(max_tracks=200, max_observations=2000,
+                                   min_tracks_per_frame=10, reference_frames=100)
+    assert select_tracks(usable, np.ones(300), scaled).sum() == 80
+    assert select_tracks(np.ones((300, 100), bool), np.ones(300), scaled).sum() == 20
+    assert select_tracks(np.ones((300, 200), bool), np.ones(300), scaled).sum() == 10
 
 
 def test_noise_sigma_closed_form():
