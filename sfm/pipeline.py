@@ -527,7 +527,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 f"({int(finals[-1][1].sum())} against {int(finals[best][1].sum())})")
         tri, registered, obs_inlier, point_err = finals[best]
 
-    fov = float(np.degrees(2.0 * np.arctan2(0.5 * W, camera.fx)))
+    fov = camera.fov_x_deg
     if focal_source == "self_calibrated" and not fov >= opts.min_credible_fov_deg:
         logger.info("focal diverged in BA (f = %.0f px): falling back to rotations only",
                     camera.fx)
@@ -766,7 +766,7 @@ def _hold_runaway_focal(ba: BundleAdjustmentResult, start: tuple, obs: Observati
     if not ba_opts.refine_focal:
         return ba, ba_opts
     fs = opts.focal_search
-    fov = float(np.degrees(2.0 * np.arctan2(0.5 * ba.camera.width, ba.camera.fx)))
+    fov = ba.camera.fov_x_deg
     if fov < opts.min_credible_fov_deg or fs.min_fov_deg <= fov <= fs.max_fov_deg:
         return ba, ba_opts
     R, t, points, camera = start

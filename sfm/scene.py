@@ -67,6 +67,11 @@ class Camera:
         """[3, 3] float64 intrinsic matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def fov_x_deg(self) -> float:
+        """Horizontal field of view in degrees (nan for a non-finite focal)."""
+        return float(np.degrees(2.0 * np.arctan2(0.5 * self.width, self.fx)))
+
     def with_focal(self, focal_px: float) -> Camera:
         """The same camera with fx = focal_px and fy scaled to keep the aspect ratio fy / fx."""
         aspect = self.fy / self.fx
