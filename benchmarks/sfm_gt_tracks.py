@@ -6,9 +6,10 @@
    GT tracks get 0.5 px Gaussian noise, 5% of the tracks become random walks and 10% of
    the dynamic tracks are labelled static (sfm.synthetic.corrupt_tracks). `sfm.reconstruct`
    runs with unknown intrinsics; ATE (Sim(3), metrics.pose via evo) relative to the GT
-   trajectory's extent, focal error, registration; and the oracle floor: the ATE that BA
-   reaches from the ground truth with the true intrinsics on the truly static tracks of
-   the same noisy input (what any estimator can hope for at that noise and track count).
+   trajectory's extent, focal error, registration; and two oracle floors: the ATE that BA
+   reaches from the ground truth on the truly static tracks of the same noisy input, with
+   the true intrinsics held and with the focal and principal point free (what any
+   estimator can hope for at that noise and track count, with known / unknown intrinsics).
 2. BA speed: our BA (scipy least_squares) and pycolmap.bundle_adjustment (Ceres) on the
    same problem -- the pipeline's BA input on one clip: same points, observations, initial
    values, Huber loss of the same scale, one round without outlier removal -- time and final
@@ -151,15 +152,25 @@ def rotation_errors_deg(gt: np.ndarray, est: np.ndarray, registered: np.ndarray)
     return {"rot_err_mean_deg": float(err.mean()), "rot_err_max_deg": float(err.max())}
 
 
-def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
-    """ATE (same units as pose_errors) that BA reaches from the ground truth, with the true
-    intrinsics held, on the truly static tracks of the same noisy input (no random walks,
-    no mislabelled movers): about the best any estimator can do on this clip at this noise
+def oracle_floor(clip, xy: np.ndarray, outlier: np.ndarray,
+                 free_intrinsics: bool = False) -> tuple[float, float]:
+    """ATE (same units as pose_errors) and focal error (%) that BA reaches from the ground
+    truth on the truly static tracks of the same noisy input (no random walks, no
+    mislabelled movers): about the best any estimator can do on this clip at this noise
     level and track count.
+
+    With the true intrinsics held (free_intrinsics False) it is the floor for known
+    intrinsics. With free_intrinsics the focal and principal point start at the truth's
+    focal and the image centre and are refined as the pipeline's BA refines them (its
+    principal-point prior included): the floor for unknown intrinsics, which is what the
+    acceptance target is measured against.
 
     Args:
         clip: an evaluation clip. xy: [N, T, 2] the noisy tracks the benchmark gave the
             pipeline. outlier: [N] bool, the random-walk tracks.
+        free_intrinsics: refine focal and principal point instead of holding the truth.
+    Returns:
+        (ATE, focal error in percent of the true focal).
     """
     from sfm.inputs import parse_intrinsics, prepare_tracks
 
@@ -170,13 +181,18 @@ def oracle_floor_ate(clip, xy: np.ndarray, outlier: np.ndarray) -> float:
     P = np.asarray(clip.points_world, np.float64)
     with np.errstate(invalid="ignore"):
         X = np.nanmean(P, axis=1) if P.ndim == 3 else P  # static points do not move
-    cam = parse_intrinsics(clip.K, *clip.image_size)
-    ba = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], X, cam, obs, 0,
-                       BundleAdjustmentOptions(refine_focal=False))
+    if free_intrinsics:
+        cam = Camera.centred(*clip.image_size, float(clip.K[0, 0]))
+        opts = BundleAdjustmentOptions(refine_focal=True, refine_principal_point=True)
+    else:
+        cam = parse_intrinsics(clip.K, *clip.image_size)
+        opts = BundleAdjustmentOptions(refine_focal=False)
+    ba = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], X, cam, obs, 0, opts)
     est = invert_poses(poses_from_rt(ba.R, ba.t))
     everyone = np.ones(clip.num_frames, bool)
     ate = pose_errors(clip.world_from_cam, est, everyone, clip.fps)["ate"]
-    return ate if np.isfinite(ate) else _umeyama_ate(clip.world_from_cam, est, everyone)
+    ate = ate if np.isfinite(ate) else _umeyama_ate(clip.world_from_cam, est, everyone)
+    return ate, 100 * (ba.camera.fx / clip.K[0, 0] - 1)
 
 
 def run_accuracy(clips: list, seed: int, only: list[int] | None = None) -> list[dict]:
@@ -230,7 +246,10 @@ def run_accuracy(clips: list, seed: int, only: list[int] | None = None) -> list[
                                           rec.registered)
             row["ate_pct_extent"] = 100 * row["ate"] / ext if ext > 0 else float("nan")
         if ext > 0:
-            row["oracle_ate_pct_extent"] = 100 * oracle_floor_ate(clip, xy, outlier) / ext
+            row["oracle_ate_pct_extent"] = 100 * oracle_floor(clip, xy, outlier)[0] / ext
+            ate_free, focal_free = oracle_floor(clip, xy, outlier, free_intrinsics=True)
+            row["oracle_free_ate_pct_extent"] = 100 * ate_free / ext
+            row["oracle_free_focal_err_pct"] = focal_free
         rows.append(row)
         logger.info("clip %d: %s", k, row)
     return rows
@@ -426,15 +445,18 @@ def print_tables(result: dict) -> None:
         print("\n## Accuracy (unknown intrinsics; 0.5 px noise, 5% random walks, 10% mislabels)")
         print(
             "| seed | trajectory | difficulty | frames | extent / depth | status | registered "
-            "| ATE % extent | oracle floor % | rot. err. mean / max deg | focal err % | time s |"
+            "| ATE % extent | floor %, true K | floor %, free K (focal err %) "
+            "| rot. err. mean / max deg | focal err % | time s |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in acc:
             print(
                 f"| {r['seed']} | {r['trajectory']} | {r['difficulty']} | {r['frames']} | "
                 f"{_fmt(r.get('extent_over_depth'))} | "
                 f"{r['status']} | {r['registered']}/{r['frames']} | "
                 f"{_fmt(r.get('ate_pct_extent'))} | {_fmt(r.get('oracle_ate_pct_extent'))} | "
+                f"{_fmt(r.get('oracle_free_ate_pct_extent'))} "
+                f"({_fmt(r.get('oracle_free_focal_err_pct'), '+.2f')}) | "
                 f"{_fmt(r.get('rot_err_mean_deg'))} / "
                 f"{_fmt(r.get('rot_err_max_deg'))} | {_fmt(r['focal_err_pct'], '+.2f')} | "
                 f"{_fmt(r['time_s'], '.1f')} |"
