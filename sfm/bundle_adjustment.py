@@ -51,7 +51,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 
 from sfm.geometry import skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
-from sfm.schur import ColumnSplit, SchurPreconditioner
+from sfm.schur import ColumnSplit, SchurPreconditioner, point_blocks
 
 __all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
            "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
@@ -115,6 +115,15 @@ class BundleAdjustmentOptions:
     #: LSMR iterations per trust-region step, and its atol = btol
     lsmr_max_iterations: int = 100
     lsmr_tolerance: float = 1e-10
+    #: 'schur' solver: after each step, this many Gauss-Newton steps on the points alone
+    #: (cameras held; 3x3 per point, each kept where it lowers that point's cost; Ceres'
+    #: "inner iterations"), and a step least_squares rejected is taken when its points,
+    #: re-solved, make it downhill. On the main BA of a 48-frame clip whose focal starts
+    #: 30 % long: 19 steps instead of 55, at a lower cost. Off by default: the pipeline's
+    #: later stages then take other paths on LK tracks (20 end-to-end clips' saved tracks:
+    #: SfM 27 % faster, but 13 reconstructions instead of 15; docs/benchmarks.md,
+    #: thirteenth session)
+    inner_point_iterations: int = 0
     #: drop observations above this reprojection error between solves
     max_reproj_error_px: float = 4.0
     #: solve-then-drop rounds (1 = a single solve, no dropping)
@@ -724,6 +733,7 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
                 return r0
             if callback is not None:
                 callback()
+            seen["y"] = y.copy()
             seen["r"] = prob.residuals(x0 + pre.to_x(y), t_fixed)
             return seen["r"]
 
@@ -738,6 +748,19 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
                             ftol=opts.function_tolerance, xtol=opts.parameter_tolerance,
                             gtol=opts.gradient_tolerance, verbose=opts.verbose)
         nfev += 1
+        if opts.inner_point_iterations > 0 and "y" in seen and (
+                not res.x.any() or float(res.cost) >= cost):
+            # the trial least_squares rejected may be downhill once its points follow
+            y = seen["y"]
+            x_t, r_t = x + pre.to_x(y), seen["r"]
+            if np.isfinite(r_t).all():
+                J_t = prob.jacobian(x_t, t_fixed)
+                x_in, r_in = _point_step(prob, x_t, r_t, J_t, t_fixed)
+                cost_in = 0.5 * float(r_in @ r_in)
+                if cost_in < cost:
+                    res.x, res.cost = y, cost_in
+                    seen["r"], seen["J"] = r_in, prob.jacobian(x_in, t_fixed)
+                    seen["inner_done"] = x_in
         step = pre.to_x(res.x)
         history.append(min(cost, float(res.cost)))
         if not res.x.any() or float(res.cost) >= cost:
@@ -749,15 +772,24 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
         Jd = J @ step
         predicted = -float(r @ Jd) - 0.5 * float(Jd @ Jd)
         actual = cost - float(res.cost)
+        x, r, J = seen.get("inner_done", x + step), seen["r"], seen.get("J")
+        if J is None:
+            J = prob.jacobian(x, t_fixed)
+        for _ in range(opts.inner_point_iterations - ("inner_done" in seen)):
+            x_in, r_in = _point_step(prob, x, r, J, t_fixed)
+            cost_in = 0.5 * float(r_in @ r_in)
+            if not cost_in < float(res.cost):
+                break
+            actual += float(res.cost) - cost_in
+            res.cost, x, r = cost_in, x_in, r_in
+            J = prob.jacobian(x, t_fixed)
+            history[-1] = cost_in
         ratio = actual / predicted if predicted > 0 else 0.0
         step_len = float(np.linalg.norm(res.x)) / (radius * g_norm)
         if ratio < 0.25:
             radius *= 0.25
         elif ratio > 0.75 and step_len > 0.95:
             radius = min(2.0 * radius, 1e3)
-        x, r, J = x + step, seen["r"], seen.get("J")
-        if J is None:
-            J = prob.jacobian(x, t_fixed)
         converged = actual <= opts.function_tolerance * cost
         cost = float(res.cost)
         message = res.message
@@ -769,6 +801,47 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
             message = "`xtol` termination condition is satisfied."
             break
     return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
+
+
+def _point_step(prob: BAProblem, x: np.ndarray, r: np.ndarray, J: csr_matrix,
+                t_fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One Gauss-Newton step of the points alone (cameras held: 3x3 per point), kept for
+    each point whose own cost it lowers; returns (x, residuals at x).
+
+    With the cameras held the points are independent problems, so each is accepted on its
+    own: a point seen along nearly one ray takes a huge depth step, which may lower the
+    total cost while leaving that point behind its cameras."""
+    if prob._split is None:
+        prob._split = ColumnSplit(J, prob.camera_columns(), prob.point_columns())
+    _, J_p = prob._split(J)
+    P = prob.tracks.size
+    H = point_blocks(J_p, P)
+    g = (J_p.T @ r).reshape(P, 3)
+    scale = np.maximum(np.trace(H, axis1=1, axis2=2), 1e-300)[:, None, None]
+    H = H + 1e-6 * scale * np.eye(3)  # a little damping along poorly seen directions
+    dX = -np.linalg.solve(H, g[..., None])[..., 0]  # [P, 3]
+    x_new = x.copy()
+    x_new[prob.off_X:prob.off_f] += dX.ravel()
+    r_new = prob.residuals(x_new, t_fixed)
+    M = len(prob.obs)
+    point_of_obs = prob.track_col[prob.obs.track]
+    before = np.bincount(point_of_obs, (r[:2 * M] ** 2).reshape(M, 2).sum(1), P)
+    after = np.bincount(point_of_obs, (r_new[:2 * M] ** 2).reshape(M, 2).sum(1), P)
+    # a point seen along nearly one ray fits as well at infinity behind its cameras (it
+    # projects to the same pixels): moves beyond half its nearest depth, or behind a
+    # camera, are not taken
+    z_old = prob._camera_points(x, t_fixed)[-1][:, 2]
+    z_new = prob._camera_points(x_new, t_fixed)[-1][:, 2]
+    near = np.full(P, np.inf)
+    np.minimum.at(near, point_of_obs, z_old)
+    behind = np.bincount(point_of_obs, ~(z_new > 0), P) > 0
+    worse = ~(after < before) | behind | ~(np.linalg.norm(dX, axis=1) <= 0.5 * near)
+    if worse.any():
+        X_cols = prob.off_X + 3 * np.flatnonzero(worse)[:, None] + np.arange(3)
+        x_new[X_cols] = x[X_cols]
+        rows = np.repeat(worse[point_of_obs], 2)
+        r_new[:2 * M][rows] = r[:2 * M][rows]
+    return x_new, r_new
 
 
 def principal_point_std_px(R: np.ndarray, t: np.ndarray, points: np.ndarray, camera: Camera,

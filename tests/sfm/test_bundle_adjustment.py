@@ -170,3 +170,54 @@ def test_per_axis_principal_point_prior():
     with pytest.raises(ValueError, match="both axes or neither"):
         BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, False, False,
                   refine_principal_point=True, principal_point_prior=(0.02, 0.0))
+
+
+def test_point_step_solves_the_points_with_cameras_held():
+    """One Gauss-Newton step on the points alone, at the true cameras of a noiseless scene,
+    takes perturbed points (nearly) onto the truth: the problem is almost linear there."""
+    from sfm.bundle_adjustment import _point_step
+
+    clip, R, t, X, ts = _scene(4, frames=10, tracks=80)
+    rng = np.random.default_rng(0)
+    X0 = X + rng.normal(0, 0.02, X.shape)
+    cam = Camera(clip.width, clip.height, clip.K[0, 0], clip.K[1, 1], clip.K[0, 2], clip.K[1, 2])
+    obs = ts.observations()
+    prob = BAProblem(R, obs, np.arange(10), 0, np.unique(obs.track), cam, False, False,
+                     loss="linear")
+    x0 = prob.pack(t, X0, cam)
+    r0 = prob.residuals(x0, t)
+    x1, r1 = _point_step(prob, x0, r0, prob.jacobian(x0, t), t)
+    assert np.allclose(r1, prob.residuals(x1, t))
+    assert r1 @ r1 < 1e-4 * (r0 @ r0)
+    X1 = prob.unpack(x1, t)[2]
+    # (the median: a point seen along nearly one ray keeps its depth error at zero cost)
+    err0 = np.median(np.abs(X0[prob.tracks] - X[prob.tracks]))
+    err1 = np.median(np.abs(X1 - X[prob.tracks]))
+    assert err1 < 1e-2 * err0
+
+
+def test_inner_point_iterations_walk_the_focal_valley_faster():
+    """Focal started 30 % long on noisy forward-motion tracks: with the points re-solved
+    after each camera step, BA reaches the same cost in fewer steps, and no point is taken
+    behind its cameras."""
+    from sfm.triangulation import reprojection_errors
+
+    clip = make_synthetic_clip(5, num_frames=24, num_tracks=200, dynamic_fraction=0.0,
+                               motion="forward")
+    cfw = invert_poses(clip.world_from_cam)
+    rng = np.random.default_rng(1)
+    noisy = prepare_tracks(clip.tracks + rng.normal(0, 0.5, clip.tracks.shape), clip.visible,
+                           clip.image_size, np.ones(200))
+    obs = noisy.observations()
+    cam0 = Camera.centred(clip.width, clip.height, clip.K[0, 0] * 1.3)
+    runs = {}
+    for inner in (0, 1):
+        opts = BundleAdjustmentOptions(num_rounds=1, max_iterations=200,
+                                       inner_point_iterations=inner, preconditioner="schur")
+        runs[inner] = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3],
+                                    clip.points_world[:, 0].astype(float), cam0, obs, 0, opts)
+    assert runs[1].final_cost <= runs[0].final_cost * (1 + 1e-6)
+    assert runs[1].num_evaluations < runs[0].num_evaluations
+    assert runs[1].camera.fx == pytest.approx(runs[0].camera.fx, rel=1e-3)
+    _, depth = reprojection_errors(runs[1].R, runs[1].t, runs[1].camera.K, obs, runs[1].points)
+    assert (depth > 0).all()
