@@ -9,7 +9,8 @@
    trajectory's extent, focal error, registration; and two oracle floors: the ATE that BA
    reaches from the ground truth on the truly static tracks of the same noisy input, with
    the true intrinsics held and with the focal and principal point free (what any
-   estimator can hope for at that noise and track count, with known / unknown intrinsics).
+   estimator can hope for at that noise and track count, with known / unknown intrinsics;
+   see `oracle_floor`).
 2. BA speed: our BA (scipy least_squares) and pycolmap.bundle_adjustment (Ceres) on the
    same problem -- the pipeline's BA input on one clip: same points, observations, initial
    values, Huber loss of the same scale, one round without outlier removal -- time and final
@@ -155,15 +156,15 @@ def rotation_errors_deg(gt: np.ndarray, est: np.ndarray, registered: np.ndarray)
 def oracle_floor(clip, xy: np.ndarray, outlier: np.ndarray,
                  free_intrinsics: bool = False) -> tuple[float, float]:
     """ATE (same units as pose_errors) and focal error (%) that BA reaches from the ground
-    truth on the truly static tracks of the same noisy input (no random walks, no
-    mislabelled movers): about the best any estimator can do on this clip at this noise
-    level and track count.
+    truth (poses, points and intrinsics) on the truly static tracks of the same noisy input
+    (no random walks, no mislabelled movers): about the best any estimator can do on this
+    clip at this noise level and track count.
 
-    With the true intrinsics held (free_intrinsics False) it is the floor for known
-    intrinsics. With free_intrinsics the focal and principal point start at the truth's
-    focal and the image centre and are refined as the pipeline's BA refines them (its
-    principal-point prior included): the floor for unknown intrinsics, which is what the
-    acceptance target is measured against.
+    free_intrinsics False: the true intrinsics held (the floor with known intrinsics). True:
+    focal and principal point refined too, without a prior (the maximum-likelihood solution
+    nearest the truth: the floor with unknown intrinsics). Both run to convergence (no stall
+    rule, up to 300 steps, inner point iterations): along the flat focal / principal-point
+    valley the default BA stops early.
 
     Args:
         clip: an evaluation clip. xy: [N, T, 2] the noisy tracks the benchmark gave the
@@ -181,12 +182,11 @@ def oracle_floor(clip, xy: np.ndarray, outlier: np.ndarray,
     P = np.asarray(clip.points_world, np.float64)
     with np.errstate(invalid="ignore"):
         X = np.nanmean(P, axis=1) if P.ndim == 3 else P  # static points do not move
-    if free_intrinsics:
-        cam = Camera.centred(*clip.image_size, float(clip.K[0, 0]))
-        opts = BundleAdjustmentOptions(refine_focal=True, refine_principal_point=True)
-    else:
-        cam = parse_intrinsics(clip.K, *clip.image_size)
-        opts = BundleAdjustmentOptions(refine_focal=False)
+    cam = parse_intrinsics(clip.K, *clip.image_size)
+    opts = BundleAdjustmentOptions(refine_focal=free_intrinsics,
+                                   refine_principal_point=free_intrinsics,
+                                   principal_point_prior=0.0, stall_tolerance=0.0,
+                                   max_iterations=300, inner_point_iterations=1)
     ba = bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], X, cam, obs, 0, opts)
     est = invert_poses(poses_from_rt(ba.R, ba.t))
     everyone = np.ones(clip.num_frames, bool)
