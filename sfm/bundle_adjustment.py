@@ -310,12 +310,17 @@ class BAProblem:
         """[3P] point columns, point by point."""
         return np.arange(self.off_X, self.off_f, dtype=np.int64)
 
-    def schur(self, J: csr_matrix, point_floor: float) -> SchurPreconditioner:
-        """The Schur change of variables at a Jacobian of this problem."""
+    def column_blocks(self, J: csr_matrix) -> tuple[csr_matrix, csr_matrix]:
+        """J's camera-and-intrinsics columns and its point columns (`camera_columns`,
+        `point_columns` order), for a Jacobian of this problem."""
         if self._split is None:
             self._split = ColumnSplit(J, self.camera_columns(), self.point_columns())
+        return self._split(J)
+
+    def schur(self, J: csr_matrix, point_floor: float) -> SchurPreconditioner:
+        """The Schur change of variables at a Jacobian of this problem."""
         return SchurPreconditioner(J, self.camera_columns(), self.point_columns(),
-                                   point_floor=point_floor, blocks=self._split(J))
+                                   point_floor=point_floor, blocks=self.column_blocks(J))
 
     def principal_point(self, x: np.ndarray) -> tuple[float, float]:
         """(cx, cy) at x, pixels."""
@@ -811,9 +816,7 @@ def _point_step(prob: BAProblem, x: np.ndarray, r: np.ndarray, J: csr_matrix,
     With the cameras held the points are independent problems, so each is accepted on its
     own: a point seen along nearly one ray takes a huge depth step, which may lower the
     total cost while leaving that point behind its cameras."""
-    if prob._split is None:
-        prob._split = ColumnSplit(J, prob.camera_columns(), prob.point_columns())
-    _, J_p = prob._split(J)
+    _, J_p = prob.column_blocks(J)
     P = prob.tracks.size
     H = point_blocks(J_p, P)
     g = (J_p.T @ r).reshape(P, 3)
