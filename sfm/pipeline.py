@@ -165,6 +165,12 @@ class PipelineOptions:
     #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
+    #: after the calibration passes, stages 4-6 run this many times more, positioning from
+    #: the rotations BA refined (the averaged ones are a few tenths of a degree off, which on
+    #: a rotation-heavy path starts BA in a worse basin)
+    repositioning_passes: int = 1
+    #: the repositioning passes hold the camera the passes before them refined
+    repositioning_holds_intrinsics: bool = True
     #: a self-calibrated focal that BA takes beyond this narrow a horizontal field of view
     #: is not credible (BA ran off along a flat valley: DAVIS blackswan went to f = 36,367 px,
     #: a 1.3 deg view); the run then ends as the flagged rotation-only result
@@ -424,84 +430,23 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                                     stats, opts)
 
         root = int(np.flatnonzero(component)[0])
-        # 4. global positioning
-        with run.stage("global_positioning"):
-            ratio, _ = track_inlier_ratio(graph, N)
-            usable = static & component[None, :]
-            selected = select_tracks(usable, ratio, opts.track_selection)
-            stats["num_selected_tracks"] = int(selected.sum())
-            obs = ts.observations(usable & selected[:, None])
-            try:
-                pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
-            except PositioningCollapsed as err:
-                if passes_done:
-                    (R, t, camera, rejected, graph, root, R_averaged,
-                     camera_averaged) = _keep_previous_pass(passes_done[-1], stats, str(err))
-                    break
-                # the translation is not observable after all: the rotation-only result,
-                # flagged, rather than a failure or an invented path
-                logger.info("%s: falling back to rotations only", err)
-                stats["positioning_collapsed"] = str(err)
-                stats["rotation_only_reason"] = ("the static tracks do not constrain the "
-                                                 "camera translation (positioning collapsed)")
-                return _rotation_result(ts, static, camera, focal_source, given, R, graph,
-                                        run, stats, opts)
-            t = pos.t
-            R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
-            points = pos.points
-            posed = np.isfinite(t).all(axis=1)
-            if not posed.any():
-                raise SfmError("no camera could be positioned: the static tracks do not agree "
-                               "on one rigid scene")
-            if not posed[root]:  # positioning gave up on the root: BA's gauge moves on
-                root = int(np.flatnonzero(posed)[0])
-
-        # 5. triangulation
-        with run.stage("triangulation"):
-            if "triangulation" not in run.skip:
-                tri = triangulate_tracks(R, t, camera.K, obs, N, replace(
-                    opts.triangulation, min_tri_angle_deg=opts.ba_min_tri_angle_deg))
-                points = tri.points
-                ba_obs = obs.subset(tri.obs_inlier)
-            else:
-                ba_obs = obs.subset(pos.weight > 0.5)
-            stats["num_triangulated_selected"] = int(np.isfinite(points).all(axis=1).sum())
-
-        # 6. bundle adjustment
-        with run.stage("bundle_adjustment"):
-            if "bundle_adjustment" not in run.skip:
-                ba_opts = _ba_options(opts, given)
-                if opts.clean_before_focal and ba_opts.refine_focal and given is None:
-                    # the focal's BA cost is flat on forward and orbit motion: a few
-                    # outlier tracks (movers labelled static) then drag it far from the
-                    # self-calibration. Drop them with the focal held first.
-                    held = replace(ba_opts, refine_focal=False, refine_principal_point=False)
-                    pre = bundle_adjust(R, t, points, camera, ba_obs, root, held,
-                                        callback=lambda: run.report(0.5))
-                    pre, dropped = _reject_tracks(pre, ba_obs, root, N, held,
-                                                  opts.track_rejection,
-                                                  lambda: run.report(0.5))
-                    rejected |= dropped
-                    ba_obs = ba_obs.subset(pre.obs_inlier)
-                    R, t, points = pre.R, pre.t, pre.points
-                ba = bundle_adjust(R, t, points, camera, ba_obs, root, ba_opts,
-                                   callback=lambda: run.report(0.5))
-                ba, ba_opts = _check_principal_point(ba, ba_obs, root, ba_opts, opts, stats,
-                                                     lambda: run.report(0.5))
-                if focal_source == "self_calibrated":
-                    ba, ba_opts = _hold_runaway_focal(ba, (R, t, points, camera), ba_obs,
-                                                      root, ba_opts, opts, stats,
-                                                      lambda: run.report(0.5))
-                ba, dropped = _reject_tracks(ba, ba_obs, root, N, ba_opts, opts.track_rejection,
-                                             lambda: run.report(0.5))
-                rejected |= dropped
-                stats["num_rejected_tracks"] = int(rejected.sum())
-                R, t, camera = ba.R, ba.t, ba.camera
-                stats["bundle_adjustment"] = {
-                    "initial_cost": ba.initial_cost, "final_cost": ba.final_cost,
-                    "num_evaluations": ba.num_evaluations, "solve_time_s": ba.solve_time_s,
-                    "num_observations": int(ba.obs_inlier.sum()), "message": ba.status}
-
+        try:
+            R, t, camera, rejected, root = _position_and_adjust(
+                ts, static, component, R, camera, graph, root, rejected, given, focal_source,
+                opts, run, stats)
+        except PositioningCollapsed as err:
+            if passes_done:
+                (R, t, camera, rejected, graph, root, R_averaged,
+                 camera_averaged) = _keep_previous_pass(passes_done[-1], stats, str(err))
+                break
+            # the translation is not observable after all: the rotation-only result,
+            # flagged, rather than a failure or an invented path
+            logger.info("%s: falling back to rotations only", err)
+            stats["positioning_collapsed"] = str(err)
+            stats["rotation_only_reason"] = ("the static tracks do not constrain the "
+                                             "camera translation (positioning collapsed)")
+            return _rotation_result(ts, static, camera, focal_source, given, R, graph,
+                                    run, stats, opts)
         passes_done.append((R, t, camera, rejected.copy(), graph, root, R_averaged,
                             camera_averaged))
         # a focal that BA moved far from the self-calibration: redo stages 2-6 with it
@@ -512,20 +457,50 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
         camera = Camera(W, H, camera.fx, camera.fy, camera.cx, camera.cy)
 
+    def final(state: tuple) -> tuple:
+        return triangulate_all(ts, static & ~state[3][:, None], state[0], state[1], state[2],
+                               opts)
+
     # 7. final triangulation of every static track, for each pass that got through BA
     with run.stage("final_triangulation"):
-        finals = [triangulate_all(ts, static & ~state[3][:, None], state[0], state[1],
-                                  state[2], opts) for state in passes_done]
-        best = _best_pass(finals)
-        if best != len(finals) - 1:
-            # a recalibration pass that restarts at the refined focal can lose frames the
-            # first pass's BA kept at that same focal (a rotation-heavy clip: 41/48 frames
-            # and 88 points against 48/48 and 224): it refines nothing then
-            (R, t, camera, rejected, graph, root, R_averaged,
-             camera_averaged) = _keep_previous_pass(
-                passes_done[best], stats, "it registered fewer frames than the first "
-                f"({int(finals[-1][1].sum())} against {int(finals[best][1].sum())})")
-        tri, registered, obs_inlier, point_err = finals[best]
+        finals = [final(state) for state in passes_done]
+    best = _best_pass(finals)
+    if best != len(finals) - 1:
+        # a recalibration pass that restarts at the refined focal can lose frames the
+        # first pass's BA kept at that same focal (a rotation-heavy clip: 41/48 frames
+        # and 88 points against 48/48 and 224): it refines nothing then
+        (R, t, camera, rejected, graph, root, R_averaged,
+         camera_averaged) = _keep_previous_pass(
+            passes_done[best], stats, "it registered fewer frames than the first "
+            f"({int(finals[-1][1].sum())} against {int(finals[best][1].sum())})")
+    # stages 4-6 again, from the best pass's BA rotations: positioning from accurate
+    # rotations starts BA nearer the truth than the first BA ended (docs/benchmarks.md,
+    # fourteenth session: eval clip 3 with the true intrinsics, ATE 0.73 -> 0.37 %)
+    for _ in range(opts.repositioning_passes if "bundle_adjustment" not in run.skip else 0):
+        component = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        if component.sum() < 2:
+            break
+        start_root = root if component[root] else int(np.flatnonzero(component)[0])
+        try:
+            state = _position_and_adjust(
+                ts, static & ~rejected[:, None], component, R, camera, graph, start_root,
+                rejected, given, focal_source, opts, run, stats,
+                hold_intrinsics=opts.repositioning_holds_intrinsics)
+        except PositioningCollapsed as err:
+            _keep_previous_pass(passes_done[best], stats, str(err), "repositioning_failed")
+            break
+        stats["repositioning_passes"] = stats.get("repositioning_passes", 0) + 1
+        passes_done.append(state[:4] + (graph, state[4], R_averaged, camera_averaged))
+        with run.stage("final_triangulation"):
+            finals.append(final(passes_done[-1]))
+        if int(finals[-1][1].sum()) < int(finals[best][1].sum()):
+            _keep_previous_pass(passes_done[best], stats, "it registered fewer frames "
+                                f"({int(finals[-1][1].sum())} against "
+                                f"{int(finals[best][1].sum())})", "repositioning_failed")
+            break
+        best = len(finals) - 1
+        R, t, camera, rejected, _, root = passes_done[best][:6]
+    tri, registered, obs_inlier, point_err = finals[best]
 
     fov = camera.fov_x_deg
     if focal_source == "self_calibrated" and not fov >= opts.min_credible_fov_deg:
@@ -570,6 +545,91 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                           stats=stats, view_graph=graph)
 
 
+def _position_and_adjust(ts: TrackSet, static: np.ndarray, component: np.ndarray,
+                         R: np.ndarray, camera: Camera, graph: ViewGraph, root: int,
+                         rejected: np.ndarray, given: Camera | None, focal_source: str,
+                         opts: PipelineOptions, run: _Run, stats: dict,
+                         hold_intrinsics: bool = False
+                         ) -> tuple[np.ndarray, np.ndarray, Camera, np.ndarray, int]:
+    """Stages 4-6 from the rotations R [T, 3, 3] of the frames in component [T]: global
+    positioning, triangulation, bundle adjustment (the camera held when hold_intrinsics)
+    and track rejection.
+
+    Returns R, t [T, 3] (cam_from_world; NaN: not posed), the camera, rejected [N] (the
+    given tracks and those dropped here) and the root frame; raises PositioningCollapsed.
+    """
+    N = ts.num_tracks
+    rejected = rejected.copy()
+    # 4. global positioning
+    with run.stage("global_positioning"):
+        ratio, _ = track_inlier_ratio(graph, N)
+        usable = static & component[None, :]
+        selected = select_tracks(usable, ratio, opts.track_selection)
+        stats["num_selected_tracks"] = int(selected.sum())
+        obs = ts.observations(usable & selected[:, None])
+        pos, R, obs = _position(R, camera.K, obs, N, root, opts.global_positioning)
+        t = pos.t
+        R = np.where(np.isfinite(t).all(axis=1)[:, None, None], R, np.nan)
+        points = pos.points
+        posed = np.isfinite(t).all(axis=1)
+        if not posed.any():
+            raise SfmError("no camera could be positioned: the static tracks do not agree "
+                           "on one rigid scene")
+        if not posed[root]:  # positioning gave up on the root: BA's gauge moves on
+            root = int(np.flatnonzero(posed)[0])
+
+    # 5. triangulation
+    with run.stage("triangulation"):
+        if "triangulation" not in run.skip:
+            tri = triangulate_tracks(R, t, camera.K, obs, N, replace(
+                opts.triangulation, min_tri_angle_deg=opts.ba_min_tri_angle_deg))
+            points = tri.points
+            ba_obs = obs.subset(tri.obs_inlier)
+        else:
+            ba_obs = obs.subset(pos.weight > 0.5)
+        stats["num_triangulated_selected"] = int(np.isfinite(points).all(axis=1).sum())
+
+    # 6. bundle adjustment
+    with run.stage("bundle_adjustment"):
+        if "bundle_adjustment" not in run.skip:
+            ba_opts = _ba_options(opts, given)
+            if hold_intrinsics:
+                ba_opts = replace(ba_opts, refine_focal=False, refine_k1=False,
+                                  refine_principal_point=False)
+            if opts.clean_before_focal and ba_opts.refine_focal and given is None:
+                # the focal's BA cost is flat on forward and orbit motion: a few
+                # outlier tracks (movers labelled static) then drag it far from the
+                # self-calibration. Drop them with the focal held first.
+                held = replace(ba_opts, refine_focal=False, refine_principal_point=False)
+                pre = bundle_adjust(R, t, points, camera, ba_obs, root, held,
+                                    callback=lambda: run.report(0.5))
+                pre, dropped = _reject_tracks(pre, ba_obs, root, N, held,
+                                              opts.track_rejection,
+                                              lambda: run.report(0.5))
+                rejected |= dropped
+                ba_obs = ba_obs.subset(pre.obs_inlier)
+                R, t, points = pre.R, pre.t, pre.points
+            ba = bundle_adjust(R, t, points, camera, ba_obs, root, ba_opts,
+                               callback=lambda: run.report(0.5))
+            ba, ba_opts = _check_principal_point(ba, ba_obs, root, ba_opts, opts, stats,
+                                                 lambda: run.report(0.5))
+            if focal_source == "self_calibrated":
+                ba, ba_opts = _hold_runaway_focal(ba, (R, t, points, camera), ba_obs,
+                                                  root, ba_opts, opts, stats,
+                                                  lambda: run.report(0.5))
+            ba, dropped = _reject_tracks(ba, ba_obs, root, N, ba_opts, opts.track_rejection,
+                                         lambda: run.report(0.5))
+            rejected |= dropped
+            stats["num_rejected_tracks"] = int(rejected.sum())
+            R, t, camera = ba.R, ba.t, ba.camera
+            stats["bundle_adjustment"] = {
+                "initial_cost": ba.initial_cost, "final_cost": ba.final_cost,
+                "num_evaluations": ba.num_evaluations, "solve_time_s": ba.solve_time_s,
+                "num_observations": int(ba.obs_inlier.sum()), "message": ba.status}
+
+    return R, t, camera, rejected, root
+
+
 def triangulate_all(ts: TrackSet, usable: np.ndarray, R: np.ndarray, t: np.ndarray,
                     camera: Camera, opts: PipelineOptions
                     ) -> tuple[TriangulationResult, np.ndarray, np.ndarray, np.ndarray]:
@@ -597,10 +657,12 @@ def _best_pass(finals: list[tuple]) -> int:
     return max((int(f[1].sum()), i) for i, f in enumerate(finals))[1]
 
 
-def _keep_previous_pass(previous: tuple, stats: dict, reason: str) -> tuple:
-    """The state of the previous calibration pass, noting why the later one failed."""
-    logger.info("the recalibration pass failed (%s): keeping the previous pass", reason)
-    stats["recalibration_failed"] = reason
+def _keep_previous_pass(previous: tuple, stats: dict, reason: str,
+                        key: str = "recalibration_failed") -> tuple:
+    """The state of the previous pass, noting in stats[key] why the later one failed."""
+    logger.info("the %s pass failed (%s): keeping the previous pass", key.split("_")[0],
+                reason)
+    stats[key] = reason
     return previous
 
 
@@ -709,7 +771,8 @@ def _reconstruct_subset(sub: TrackSet, camera: Camera, refine_focal: bool,
                        max_principal_point_std_px=0.0,
                        refine_given_intrinsics=refine_focal,
                        refine_given_principal_point=fs.refine_principal_point,
-                       max_calibration_passes=1, skip=(), max_blas_threads=None, workers=1)
+                       max_calibration_passes=1, repositioning_passes=0, skip=(),
+                       max_blas_threads=None, workers=1)
     return _reconstruct(sub.xy, sub.visible, (sub.width, sub.height), sub.static_weight,
                         camera, sub_opts, None)
 

@@ -221,9 +221,10 @@ def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch, second_pa
                                    seed=4)
     # any focal change in BA asks for a second pass; two-view self-calibration, so that
     # _position runs once per pass (the focal search would call it per candidate)
-    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view")
+    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view",
+                           repositioning_passes=0)
     first = _run(clip, labels=labels, tracks=xy,
-                 options=PipelineOptions(max_calibration_passes=1,
+                 options=PipelineOptions(max_calibration_passes=1, repositioning_passes=0,
                                          self_calibration_method="two_view"))
     position, calls = pipeline._position, []
 
@@ -243,3 +244,53 @@ def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch, second_pa
     assert rec.stats["recalibration_failed"] == reason
     assert rec.camera.fx == pytest.approx(first.camera.fx, rel=1e-9)
     np.testing.assert_allclose(rec.cam_from_world, first.cam_from_world, atol=1e-9)
+
+
+def _spy_positioning(monkeypatch, collapse_call: int | None = None) -> list:
+    """Record the rotations each global positioning call starts from; optionally make call
+    number collapse_call (1-based) collapse."""
+    import sfm.pipeline as pipeline
+    from sfm.errors import PositioningCollapsed
+
+    position, starts = pipeline._position, []
+
+    def spy(R, *args, **kwargs):
+        starts.append(R.copy())
+        if len(starts) == collapse_call:
+            raise PositioningCollapsed("collapsed for the test")
+        return position(R, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_position", spy)
+    return starts
+
+
+def test_the_repositioning_pass_starts_from_the_adjusted_rotations(monkeypatch):
+    clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=2)
+    opts = dict(intrinsics=clip.K, options=PipelineOptions(repositioning_passes=0))
+    once = _run(clip, labels=labels, tracks=xy, **opts)
+    starts = _spy_positioning(monkeypatch)
+    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
+    assert len(starts) == 2 and rec.stats["repositioning_passes"] == 1
+    # the second positioning starts from the first pass's BA rotations, not the averaged ones
+    np.testing.assert_allclose(starts[1], once.cam_from_world[:, :3, :3], atol=1e-12)
+    assert np.degrees(np.abs(starts[1] - starts[0]).max()) > 1e-3
+    assert rec.status == "ok" and rec.registered.all()
+    rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    rot0, cmax0, _ = pose_errors(once.world_from_cam, clip.world_from_cam)
+    assert rot < 0.3 and cmax < 0.01
+    assert cmax < 1.5 * cmax0
+
+
+def test_a_collapsed_repositioning_pass_keeps_the_previous_pass(monkeypatch):
+    clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=2)
+    once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
+                options=PipelineOptions(repositioning_passes=0))
+    starts = _spy_positioning(monkeypatch, collapse_call=2)
+    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
+    assert len(starts) == 2 and "repositioning_passes" not in rec.stats
+    assert rec.stats["repositioning_failed"] == "collapsed for the test"
+    np.testing.assert_allclose(rec.cam_from_world, once.cam_from_world, atol=1e-9)
