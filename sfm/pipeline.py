@@ -166,9 +166,13 @@ class PipelineOptions:
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
     #: after the calibration passes, stages 4-6 run this many times more, positioning from
-    #: the rotations BA refined (the averaged ones are a few tenths of a degree off, which on
-    #: a rotation-heavy path starts BA in a worse basin)
-    repositioning_passes: int = 1
+    #: the best pass's BA rotations (the averaged ones are a few tenths of a degree off,
+    #: which on a rotation-heavy path starts BA in a worse basin), kept when they register
+    #: as many frames. Off: on the 20 end-to-end clips' LK tracks one more clip under 1 %
+    #: ATE and the same median, on the 8,192-track eval clips no target flips, but the
+    #: 300-frame x 5,000-track SfM takes 89 s instead of about 55 (docs/benchmarks.md,
+    #: fourteenth session)
+    repositioning_passes: int = 0
     #: the repositioning passes hold the camera the passes before them refined
     repositioning_holds_intrinsics: bool = True
     #: a self-calibrated focal that BA takes beyond this narrow a horizontal field of view

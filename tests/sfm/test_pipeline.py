@@ -221,10 +221,9 @@ def test_a_failed_recalibration_pass_keeps_the_first_pass(monkeypatch, second_pa
                                    seed=4)
     # any focal change in BA asks for a second pass; two-view self-calibration, so that
     # _position runs once per pass (the focal search would call it per candidate)
-    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view",
-                           repositioning_passes=0)
+    opts = PipelineOptions(recalibration_threshold=0.0, self_calibration_method="two_view")
     first = _run(clip, labels=labels, tracks=xy,
-                 options=PipelineOptions(max_calibration_passes=1, repositioning_passes=0,
+                 options=PipelineOptions(max_calibration_passes=1,
                                          self_calibration_method="two_view"))
     position, calls = pipeline._position, []
 
@@ -268,10 +267,10 @@ def test_the_repositioning_pass_starts_from_the_adjusted_rotations(monkeypatch):
     clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
     xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
                                    seed=2)
-    opts = dict(intrinsics=clip.K, options=PipelineOptions(repositioning_passes=0))
-    once = _run(clip, labels=labels, tracks=xy, **opts)
+    once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
     starts = _spy_positioning(monkeypatch)
-    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
+    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
+               options=PipelineOptions(repositioning_passes=1))
     assert len(starts) == 2 and rec.stats["repositioning_passes"] == 1
     # the second positioning starts from the first pass's BA rotations, not the averaged ones
     np.testing.assert_allclose(starts[1], once.cam_from_world[:, :3, :3], atol=1e-12)
@@ -287,10 +286,10 @@ def test_a_collapsed_repositioning_pass_keeps_the_previous_pass(monkeypatch):
     clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
     xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
                                    seed=2)
-    once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
-                options=PipelineOptions(repositioning_passes=0))
+    once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
     starts = _spy_positioning(monkeypatch, collapse_call=2)
-    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
+    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
+               options=PipelineOptions(repositioning_passes=1))
     assert len(starts) == 2 and "repositioning_passes" not in rec.stats
     assert rec.stats["repositioning_failed"] == "collapsed for the test"
     np.testing.assert_allclose(rec.cam_from_world, once.cam_from_world, atol=1e-9)
