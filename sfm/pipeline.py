@@ -490,7 +490,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 ts, static & ~rejected[:, None], component, R, camera, graph, start_root,
                 rejected, given, focal_source, opts, run, stats,
                 hold_intrinsics=opts.repositioning_holds_intrinsics)
-        except PositioningCollapsed as err:
+        except SfmCancelled:
+            raise
+        except SfmError as err:  # collapsed, or nothing positioned: it refines nothing
             _keep_previous_pass(passes_done[best], stats, str(err), "repositioning_failed")
             break
         stats["repositioning_passes"] = stats.get("repositioning_passes", 0) + 1
