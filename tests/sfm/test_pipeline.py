@@ -263,33 +263,34 @@ def _spy_positioning(monkeypatch, collapse_call: int | None = None) -> list:
     return starts
 
 
-def test_the_repositioning_pass_starts_from_the_adjusted_rotations(monkeypatch):
+def _without_and_with_repositioning(monkeypatch, collapse_call: int | None = None):
+    """A noisy handheld clip reconstructed (known intrinsics) without the repositioning
+    pass, then with it under `_spy_positioning`: (clip, without, with, positioning starts)."""
     clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
     xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
                                    seed=2)
     once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
-    starts = _spy_positioning(monkeypatch)
+    starts = _spy_positioning(monkeypatch, collapse_call)
     rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
                options=PipelineOptions(repositioning_passes=1))
+    return clip, once, rec, starts
+
+
+def test_the_repositioning_pass_starts_from_the_adjusted_rotations(monkeypatch):
+    clip, once, rec, starts = _without_and_with_repositioning(monkeypatch)
     assert len(starts) == 2 and rec.stats["repositioning_passes"] == 1
     # the second positioning starts from the first pass's BA rotations, not the averaged ones
     np.testing.assert_allclose(starts[1], once.cam_from_world[:, :3, :3], atol=1e-12)
     assert np.degrees(np.abs(starts[1] - starts[0]).max()) > 1e-3
     assert rec.status == "ok" and rec.registered.all()
     rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
-    rot0, cmax0, _ = pose_errors(once.world_from_cam, clip.world_from_cam)
+    _, cmax0, _ = pose_errors(once.world_from_cam, clip.world_from_cam)
     assert rot < 0.3 and cmax < 0.01
     assert cmax < 1.5 * cmax0
 
 
 def test_a_collapsed_repositioning_pass_keeps_the_previous_pass(monkeypatch):
-    clip = make_synthetic_clip(2, num_frames=30, num_tracks=400, motion="handheld")
-    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
-                                   seed=2)
-    once = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K)
-    starts = _spy_positioning(monkeypatch, collapse_call=2)
-    rec = _run(clip, labels=labels, tracks=xy, intrinsics=clip.K,
-               options=PipelineOptions(repositioning_passes=1))
+    _, once, rec, starts = _without_and_with_repositioning(monkeypatch, collapse_call=2)
     assert len(starts) == 2 and "repositioning_passes" not in rec.stats
     assert rec.stats["repositioning_failed"] == "collapsed for the test"
     np.testing.assert_allclose(rec.cam_from_world, once.cam_from_world, atol=1e-9)
