@@ -41,7 +41,7 @@ from sfm.bundle_adjustment import (
     bundle_adjust,
     principal_point_std_px,
 )
-from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError
+from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError, SfmInputError
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
@@ -53,9 +53,11 @@ from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
 from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
 from sfm.threads import blas_threads
 from sfm.track_filters import (
+    NeighbourVoteOptions,
     TrackRejectionOptions,
     TrackSelectionOptions,
     inconsistent_tracks,
+    neighbour_vote,
     noise_sigma_px,
     select_tracks,
 )
@@ -115,6 +117,9 @@ class PipelineOptions:
     """Options of every stage; solvers and losses are built from them when a stage runs."""
 
     inputs: InputOptions = field(default_factory=InputOptions)
+    #: static-labelled tracks moving with their dynamic-labelled neighbours are relabelled
+    #: dynamic before anything else (sfm.track_filters.neighbour_vote)
+    neighbour_vote: NeighbourVoteOptions = field(default_factory=NeighbourVoteOptions)
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
     focal_search: FocalSearchOptions = field(default_factory=FocalSearchOptions)
     #: 'focal_search' (candidates scored by a subset reconstruction, see sfm.focal_search)
@@ -165,6 +170,23 @@ class PipelineOptions:
     #: again with the refined focal (at most max_calibration_passes passes in all)
     recalibration_threshold: float = 0.03
     max_calibration_passes: int = 2
+    #: the recalibration pass starts at a camera refitted by BA over every static track,
+    #: the low-parallax ones too (on a rotation-heavy path they pin the focal and the
+    #: principal point as points at infinity would; the main BA leaves them out for the
+    #: poses' sake, see ba_min_tri_angle_deg), and holds it: the first pass's rotations
+    #: came from the wrong focal, and its BA, freeing the focal, stays near those
+    #: (docs/benchmarks.md, fifteenth session)
+    camera_refit: bool = True
+    #: the refit's BA: at most this many steps, stopping when 5 steps lower the cost by
+    #: less than camera_refit_stall_tolerance (the focal valley is flat: the main BA's
+    #: 1e-3 stops it early), on at most this many observations (every k-th track: the
+    #: camera is 3 numbers)
+    #: ... and is followed by one repositioning pass (as repositioning_passes; eval clip
+    #: 3: ATE 0.75 -> 0.40 % of the path), only there: it costs a third more SfM time
+    camera_refit_repositions: bool = True
+    camera_refit_max_iterations: int = 100
+    camera_refit_stall_tolerance: float = 1e-5
+    camera_refit_max_observations: int = 100_000
     #: after the calibration passes, stages 4-6 run this many times more, positioning from
     #: the best pass's BA rotations (the averaged ones are a few tenths of a degree off,
     #: which on a rotation-heavy path starts BA in a worse basin), kept when they register
@@ -349,6 +371,13 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     T, N = ts.num_frames, ts.num_tracks
     stats: dict = {"num_frames": T, "num_tracks": N,
                    "num_static_tracks": int((static.sum(axis=1) >= 2).sum())}
+    if opts.neighbour_vote.enabled:
+        labelled_static = static.sum(axis=1) * 2 >= np.maximum(ts.visible.sum(axis=1), 1)
+        flip = neighbour_vote(ts.xy, ts.visible, labelled_static, opts.neighbour_vote)
+        static &= ~flip[:, None]
+        stats["num_relabelled_dynamic"] = int(flip.sum())
+        if not (static.sum(axis=1) >= 2).any():
+            raise SfmInputError("no static track is left after the neighbour vote")
 
     given = parse_intrinsics(intrinsics, W, H)
     # 1. self-calibration
@@ -390,6 +419,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     # positioning collapses (cat.mp4, at a refined focal 6 % from the first) keeps the
     # previous one rather than ending rotation-only, and stage 7 keeps the better of them
     passes_done: list[tuple] = []
+    hold_camera = False  # a pass at the refitted camera holds it (camera_refit)
     for calibration_pass in range(max(passes, 1)):
         static = static & ~rejected[:, None]
         stats["calibration_passes"] = calibration_pass + 1
@@ -437,7 +467,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
         try:
             R, t, camera, rejected, root = _position_and_adjust(
                 ts, static, component, R, camera, graph, root, rejected, given, focal_source,
-                opts, run, stats)
+                opts, run, stats, hold_intrinsics=hold_camera)
         except PositioningCollapsed as err:
             if passes_done:
                 (R, t, camera, rejected, graph, root, R_averaged,
@@ -459,6 +489,14 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                 abs(camera.fx / f_start - 1.0) <= opts.recalibration_threshold):
             break
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
+        if opts.camera_refit:
+            with run.stage("bundle_adjustment"):
+                refit = _refit_camera(ts, static & ~rejected[:, None], R, t, camera, root,
+                                      opts, run)
+            stats["camera_refit"] = {"ba_px": camera.fx, "refit_px": refit.fx,
+                                     "refit_principal_point": [refit.cx, refit.cy]}
+            camera, hold_camera = refit, True
+            continue
         camera = Camera(W, H, camera.fx, camera.fy, camera.cx, camera.cy)
 
     def final(state: tuple) -> tuple:
@@ -480,7 +518,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     # stages 4-6 again, from the best pass's BA rotations: positioning from accurate
     # rotations starts BA nearer the truth than the first BA ended (docs/benchmarks.md,
     # fourteenth session: eval clip 3 with the true intrinsics, ATE 0.73 -> 0.37 %)
-    for _ in range(opts.repositioning_passes if "bundle_adjustment" not in run.skip else 0):
+    repositioning = opts.repositioning_passes + int(
+        hold_camera and opts.camera_refit_repositions)
+    for _ in range(repositioning if "bundle_adjustment" not in run.skip else 0):
         component = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
         if component.sum() < 2:
             break
@@ -655,6 +695,29 @@ def triangulate_all(ts: TrackSet, usable: np.ndarray, R: np.ndarray, t: np.ndarr
     with np.errstate(invalid="ignore", divide="ignore"):
         point_err = np.where(err_cnt > 0, err_sum / err_cnt, np.nan)
     return tri, registered, obs_inlier, point_err
+
+
+def _refit_camera(ts: TrackSet, static: np.ndarray, R: np.ndarray, t: np.ndarray,
+                  camera: Camera, root: int, opts: PipelineOptions, run: _Run) -> Camera:
+    """The camera of a BA run to convergence from the poses R [T, 3, 3], t [T, 3] over
+    every static track (static [N, T]), however little parallax it has; the given camera
+    when that BA's focal is not credible (outside the focal search's field of view)."""
+    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    usable = static & posed[None, :]
+    every = int(np.ceil(usable.sum() / max(opts.camera_refit_max_observations, 1)))
+    if every > 1:
+        usable = usable & (np.arange(ts.num_tracks) % every == 0)[:, None]
+    obs = ts.observations(usable)
+    tri = triangulate_tracks(R, t, camera.K, obs, ts.num_tracks,
+                             replace(opts.triangulation, min_tri_angle_deg=0.0), k1=camera.k1)
+    ba_opts = replace(_ba_options(opts, None), stall_tolerance=opts.camera_refit_stall_tolerance,
+                      max_iterations=opts.camera_refit_max_iterations)
+    ba = bundle_adjust(R, t, tri.points, camera, obs.subset(tri.obs_inlier), root, ba_opts,
+                       callback=lambda: run.report(0.5))
+    fs = opts.focal_search
+    if not fs.min_fov_deg <= ba.camera.fov_x_deg <= fs.max_fov_deg:
+        return camera
+    return ba.camera
 
 
 def _best_pass(finals: list[tuple]) -> int:

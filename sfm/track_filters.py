@@ -8,6 +8,7 @@ import numpy as np
 from scipy.special import chdtrc  # = scipy.stats.chi2.sf, without scipy.stats' 0.45 s import
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
+           "NeighbourVoteOptions", "neighbour_vote",
            "noise_sigma_px", "inconsistent_tracks"]
 
 
@@ -174,3 +175,60 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
         keep_rejected[order[:cap]] = True
         rejected &= keep_rejected
     return rejected, sigma
+
+
+@dataclass
+class NeighbourVoteOptions:
+    """Static-labelled tracks that move like their dynamic-labelled neighbours: relabelled
+    dynamic. A segmentation that misses part of a mover leaves tracks on it labelled static;
+    they move rigidly with the mover, so bundle adjustment fits them by bending the camera
+    path (generated clip 3, 8,192 tracks: 85 such tracks among 2,516 points, ATE 2.9 % of
+    the path against a 0.4 % floor). Their neighbours on the mover move with them and are
+    mostly labelled dynamic; a static track's agreeing neighbours are static ones."""
+
+    enabled: bool = True
+    #: neighbours compared, by image distance at the window's first frame
+    num_neighbours: int = 10
+    #: displacements over this many frames are compared
+    window_frames: int = 4
+    #: a neighbour agrees when the two displacements differ by less than this, pixels
+    max_flow_difference_px: float = 1.0
+    #: a static-labelled track is relabelled when more than this share of its agreeing
+    #: neighbours (summed over every window) are labelled dynamic ...
+    max_dynamic_share: float = 0.5
+    #: ... and it had at least this many agreements in all
+    min_agreements: int = 10
+
+
+def neighbour_vote(tracks: np.ndarray, visible: np.ndarray, static: np.ndarray,
+                   opts: NeighbourVoteOptions) -> np.ndarray:
+    """[N] bool: the static-labelled tracks whose agreeing neighbours are mostly dynamic.
+
+    Args:
+        tracks: [N, T, 2] pixels. visible: [N, T] bool.
+        static: [N] bool, tracks labelled static (the others count as dynamic).
+        opts: see NeighbourVoteOptions.
+    """
+    # scipy's k-d tree rather than OpenCV's FLANN: exact neighbours, and no index build
+    # per window worth caching
+    from scipy.spatial import cKDTree
+
+    N, T = visible.shape
+    step = max(int(opts.window_frames), 1)
+    k = int(opts.num_neighbours)
+    agree_dyn = np.zeros(N)
+    agree_all = np.zeros(N)
+    for t0 in range(0, T - step, step):
+        both = np.flatnonzero(visible[:, t0] & visible[:, t0 + step])
+        if both.size <= k:
+            continue
+        p = tracks[both, t0]
+        flow = tracks[both, t0 + step] - p
+        _, nn = cKDTree(p).query(p, k=k + 1)
+        nn = nn[:, 1:]  # the track itself comes first
+        agree = np.linalg.norm(flow[nn] - flow[:, None], axis=2) < opts.max_flow_difference_px
+        dyn = ~static[both][nn]
+        agree_all[both] += agree.sum(axis=1)
+        agree_dyn[both] += (agree & dyn).sum(axis=1)
+    share = agree_dyn / np.maximum(agree_all, 1)
+    return static & (agree_all >= opts.min_agreements) & (share > opts.max_dynamic_share)

@@ -294,3 +294,27 @@ def test_a_collapsed_repositioning_pass_keeps_the_previous_pass(monkeypatch):
     assert len(starts) == 2 and "repositioning_passes" not in rec.stats
     assert rec.stats["repositioning_failed"] == "collapsed for the test"
     np.testing.assert_allclose(rec.cam_from_world, once.cam_from_world, atol=1e-9)
+
+
+def test_the_recalibration_pass_holds_the_refitted_camera(monkeypatch):
+    # the focal search made to miss by 12 %: the first pass's BA moves the focal back, the
+    # camera is refitted over every static track and the second pass runs at it, held
+    import sfm.pipeline as pipeline
+    from sfm.focal_search import FocalSearchResult
+
+    clip = make_synthetic_clip(3, num_frames=30, num_tracks=400, motion="handheld")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=3)
+    wrong = 1.12 * clip.K[0, 0]
+    monkeypatch.setattr(pipeline, "search_focal", lambda *a, **k: FocalSearchResult(
+        wrong, np.array([wrong]), np.array([0.5]), 0, False))
+    rec = _run(clip, labels=labels, tracks=xy, options=PipelineOptions(camera_refit=True))
+    assert rec.status == "ok" and rec.registered.all()
+    assert rec.stats["calibration_passes"] == 2
+    refit = rec.stats["camera_refit"]
+    assert abs(refit["ba_px"] / wrong - 1) > 0.03
+    assert rec.camera.fx == refit["refit_px"]  # held through the second pass
+    assert [rec.camera.cx, rec.camera.cy] == refit["refit_principal_point"]
+    assert abs(rec.camera.fx / clip.K[0, 0] - 1) < 0.02
+    rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    assert rot < 0.3 and cmax < 0.01

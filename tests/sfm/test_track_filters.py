@@ -1,7 +1,12 @@
 import numpy as np
 import pytest
 
-from sfm.track_filters import TrackSelectionOptions, select_tracks
+from sfm.track_filters import (
+    NeighbourVoteOptions,
+    TrackSelectionOptions,
+    neighbour_vote,
+    select_tracks,
+)
 
 
 def test_select_tracks_caps_and_covers_frames():
@@ -85,3 +90,38 @@ def test_noiseless_tracks_are_kept():
     e = np.random.default_rng(2).random(500) * 1e-6  # round-off level residuals
     rejected, sigma = inconsistent_tracks(track, e, 50)
     assert sigma == 0.1 and not rejected.any()
+
+
+def _panning_scene_with_a_mover(seed: int = 0):
+    """Background tracks flowing 2 px a frame to the left, a mover blob flowing (+3, +1) px;
+    (tracks [N, T, 2], visible [N, T], on_mover [N])."""
+    rng = np.random.default_rng(seed)
+    T = 12
+    bg = rng.uniform([0, 0], [640, 480], (600, 2))
+    mover = rng.uniform([250, 180], [350, 260], (120, 2))
+    steps = np.arange(T)[None, :, None]
+    tracks = np.concatenate([bg[:, None] + steps * np.array([-2.0, 0.0]),
+                             mover[:, None] + steps * np.array([3.0, 1.0])])
+    tracks += rng.normal(0, 0.2, tracks.shape)
+    on_mover = np.r_[np.zeros(len(bg), bool), np.ones(len(mover), bool)]
+    return tracks, np.ones(tracks.shape[:2], bool), on_mover
+
+
+def test_neighbour_vote_finds_static_labels_on_a_mover():
+    tracks, visible, on_mover = _panning_scene_with_a_mover()
+    static = ~on_mover
+    missed = np.flatnonzero(on_mover)[::10]  # 12 mover tracks the segmentation missed
+    static[missed] = True
+    flip = neighbour_vote(tracks, visible, static, NeighbourVoteOptions(enabled=True))
+    assert flip[missed].all()
+    assert not flip[~on_mover].any()  # background next to the mover stays static
+
+
+def test_neighbour_vote_leaves_a_correctly_labelled_scene_alone():
+    tracks, visible, on_mover = _panning_scene_with_a_mover(1)
+    flip = neighbour_vote(tracks, visible, ~on_mover, NeighbourVoteOptions(enabled=True))
+    assert not flip.any()
+    # a mover labelled static as a whole is the segmentation's call, not the vote's
+    flip = neighbour_vote(tracks, visible, np.ones(len(tracks), bool),
+                          NeighbourVoteOptions(enabled=True))
+    assert not flip.any()
