@@ -174,7 +174,9 @@ class PipelineOptions:
     #: the low-parallax ones too (on a rotation-heavy path they pin the focal and the
     #: principal point as points at infinity would; the main BA leaves them out for the
     #: poses' sake, see ba_min_tri_angle_deg), and holds it: the first pass's rotations
-    #: came from the wrong focal, and its BA, freeing the focal, stays near those
+    #: came from the focal BA moved away from, and BA, freeing the focal again, stays near
+    #: them. Refitting after every first pass instead (not only when BA moved the focal)
+    #: changed no result on the 8,192-track eval clips but cost up to 2x the time
     #: (docs/benchmarks.md, fifteenth session)
     camera_refit: bool = True
     #: the refit's BA: at most this many steps, stopping when 5 steps lower the cost by
@@ -485,7 +487,7 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
                             camera_averaged))
         # a focal that BA moved far from the self-calibration: redo stages 2-6 with it
         f_start = stats.get("self_calibration", {}).get("focal_px", camera.fx)
-        if calibration_pass > 0 or "bundle_adjustment" in run.skip or (
+        if calibration_pass + 1 >= passes or "bundle_adjustment" in run.skip or (
                 abs(camera.fx / f_start - 1.0) <= opts.recalibration_threshold):
             break
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
@@ -518,8 +520,9 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     # stages 4-6 again, from the best pass's BA rotations: positioning from accurate
     # rotations starts BA nearer the truth than the first BA ended (docs/benchmarks.md,
     # fourteenth session: eval clip 3 with the true intrinsics, ATE 0.73 -> 0.37 %)
+    refit_pass_kept = hold_camera and best == len(passes_done) - 1 > 0
     repositioning = opts.repositioning_passes + int(
-        hold_camera and opts.camera_refit_repositions)
+        refit_pass_kept and opts.camera_refit_repositions)
     for _ in range(repositioning if "bundle_adjustment" not in run.skip else 0):
         component = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
         if component.sum() < 2:
