@@ -179,13 +179,13 @@ class PipelineOptions:
     #: changed no result on the 8,192-track eval clips but cost up to 2x the time
     #: (docs/benchmarks.md, fifteenth session)
     camera_refit: bool = True
+    #: ... and that pass, when kept, is followed by one repositioning pass (as
+    #: repositioning_passes; eval clip 3: ATE 0.75 -> 0.40 % of the path)
+    camera_refit_repositions: bool = True
     #: the refit's BA: at most this many steps, stopping when 5 steps lower the cost by
     #: less than camera_refit_stall_tolerance (the focal valley is flat: the main BA's
     #: 1e-3 stops it early), on at most this many observations (every k-th track: the
     #: camera is 3 numbers)
-    #: ... and is followed by one repositioning pass (as repositioning_passes; eval clip
-    #: 3: ATE 0.75 -> 0.40 % of the path), only there: it costs a third more SfM time
-    camera_refit_repositions: bool = True
     camera_refit_max_iterations: int = 100
     camera_refit_stall_tolerance: float = 1e-5
     camera_refit_max_observations: int = 100_000
