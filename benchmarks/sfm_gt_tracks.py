@@ -48,7 +48,7 @@ from sfm.bundle_adjustment import (  # noqa: E402
     bundle_adjust,
     robust_cost,  # noqa: E402
 )
-from sfm.geometry import invert_poses, poses_from_rt, so3_exp  # noqa: E402
+from sfm.geometry import invert_poses, posed_frames, poses_from_rt, so3_exp  # noqa: E402
 from sfm.scene import Camera, Observations  # noqa: E402
 from sfm.synthetic import corrupt_tracks, make_synthetic_clip  # noqa: E402
 
@@ -302,7 +302,7 @@ def perturbed_problem(clip, seed: int) -> tuple:
 
 def _active(problem) -> Observations:
     R, t, X, cam, obs, root = problem
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     ok = posed[obs.frame] & np.isfinite(X[obs.track]).all(axis=1) & (obs.weight > 0)
     counts = np.bincount(obs.track[ok], minlength=len(X))
     ok &= counts[obs.track] >= 2

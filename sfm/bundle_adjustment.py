@@ -49,7 +49,7 @@ import scipy.linalg
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
-from sfm.geometry import skew, so3_exp, so3_left_jacobian
+from sfm.geometry import posed_frames, skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
 from sfm.schur import ColumnSplit, SchurPreconditioner, point_blocks
 
@@ -604,7 +604,7 @@ def bundle_adjust(
     if opts.preconditioner == "schur" and opts.tr_solver != "lsmr":
         raise ValueError("preconditioner 'schur' needs tr_solver 'lsmr'")
     if opts.preconditioner == "auto":
-        has_pose = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        has_pose = posed_frames(R, t)
         n_free = int(np.unique(obs.frame[has_pose[obs.frame]]).size)
         schur = opts.tr_solver == "lsmr" and n_free <= opts.max_schur_frames
         opts = replace(opts, preconditioner="schur" if schur else "block_jacobi")
@@ -612,7 +612,7 @@ def bundle_adjust(
     t = t.copy()
     X = points.copy()
     cam = camera
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     if not posed[root]:
         raise ValueError(f"root frame {root} has no pose")
     active = posed[obs.frame] & np.isfinite(X[obs.track]).all(axis=1) & (obs.weight > 0)
@@ -868,7 +868,7 @@ def principal_point_std_px(R: np.ndarray, t: np.ndarray, points: np.ndarray, cam
     quadratic beyond. Fewer observations can only widen the covariance, so the long-clip
     answer errs towards holding the principal point.
     """
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     frames = np.flatnonzero(posed)
     if frames.size > options.max_schur_frames:
         subset = frames[np.round(np.linspace(0, frames.size - 1,

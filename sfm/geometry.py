@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "posed_frames",
     "skew",
     "so3_exp",
     "so3_log",
@@ -184,6 +185,11 @@ def project_points(
 def camera_centers(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Camera centres c = -R^T t [..., 3] in world coordinates from cam_from_world R, t."""
     return -np.einsum("...ji,...j->...i", R, t)
+
+
+def posed_frames(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """[T] bool: frames with a pose (no NaN in their rotation [T, 3, 3] or translation [T, 3])."""
+    return np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
 
 
 def poses_from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ from sfm.bundle_adjustment import (
 )
 from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError, SfmInputError
 from sfm.focal_search import FocalSearchOptions, search_focal
-from sfm.geometry import bearings_from_pixels, poses_from_rt
+from sfm.geometry import bearings_from_pixels, posed_frames, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.keyframes import KeyframeOptions, keyframe_indices, register_by_pnp
@@ -520,11 +520,11 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     # stages 4-6 again, from the best pass's BA rotations: positioning from accurate
     # rotations starts BA nearer the truth than the first BA ended (docs/benchmarks.md,
     # fourteenth session: eval clip 3 with the true intrinsics, ATE 0.73 -> 0.37 %)
-    refit_pass_kept = hold_camera and best == len(passes_done) - 1 > 0
+    refit_pass_kept = hold_camera and len(passes_done) > 1 and best == len(passes_done) - 1
     repositioning = opts.repositioning_passes + int(
         refit_pass_kept and opts.camera_refit_repositions)
     for _ in range(repositioning if "bundle_adjustment" not in run.skip else 0):
-        component = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        component = posed_frames(R, t)
         if component.sum() < 2:
             break
         start_root = root if component[root] else int(np.flatnonzero(component)[0])
@@ -687,7 +687,7 @@ def triangulate_all(ts: TrackSet, usable: np.ndarray, R: np.ndarray, t: np.ndarr
     inlier observations, observation inliers [N, T], mean inlier error per point [N])."""
     N, T = usable.shape
     all_obs = ts.observations(usable)
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     tri = triangulate_tracks(R, t, camera.K, all_obs, N, opts.triangulation, k1=camera.k1)
     per_frame = np.bincount(all_obs.frame[tri.obs_inlier], minlength=T)
     registered = posed & (per_frame >= opts.motion.min_observations_per_frame)
@@ -705,7 +705,7 @@ def _refit_camera(ts: TrackSet, static: np.ndarray, R: np.ndarray, t: np.ndarray
     """The camera of a BA run to convergence from the poses R [T, 3, 3], t [T, 3] over
     every static track (static [N, T]), however little parallax it has; the given camera
     when that BA's focal is not credible (outside the focal search's field of view)."""
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     usable = static & posed[None, :]
     every = int(np.ceil(usable.sum() / max(opts.camera_refit_max_observations, 1)))
     if every > 1:
@@ -808,7 +808,7 @@ def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
     Args: R, t [T, 3, 3], [T, 3] cam_from_world (NaN: not positioned); points [N, 3];
         obs: the positioned observations.
     """
-    posed = np.isfinite(t).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+    posed = posed_frames(R, t)
     ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1)
     if posed.sum() < 2 or not ok.any():
         return  # nothing positioned: the caller says so

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sfm.geometry import camera_centers, pixels_to_normalized
+from sfm.geometry import camera_centers, pixels_to_normalized, posed_frames
 from sfm.scene import Observations
 
 __all__ = [
@@ -244,7 +244,7 @@ def triangulate_tracks(
         A TriangulationResult.
     """
     opts = options or TriangulationOptions()
-    posed = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    posed = posed_frames(R, t)
     Rf = np.where(posed[:, None, None], R, np.eye(3))
     tf = np.where(posed[:, None], t, 0.0)
     inlier = posed[obs.frame] & (obs.weight > 0)

@@ -84,3 +84,13 @@ def test_pose_inverse_round_trip_and_centres():
     assert np.allclose(invert_poses(invert_poses(P)), P)
     assert np.allclose(invert_poses(P)[:, :3, 3], camera_centers(R, t))
     assert np.allclose(P @ invert_poses(P), np.eye(4), atol=1e-12)
+
+
+def test_posed_frames_needs_a_whole_pose():
+    from sfm.geometry import posed_frames
+
+    R = np.tile(np.eye(3), (3, 1, 1))
+    t = np.zeros((3, 3))
+    R[1, 2, 0] = np.nan  # a rotation with a hole
+    t[2, 1] = np.nan  # a translation with a hole
+    assert posed_frames(R, t).tolist() == [True, False, False]
