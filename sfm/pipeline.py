@@ -27,6 +27,7 @@ scale is that of global positioning (mean point depth about one).
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable
@@ -42,6 +43,7 @@ from sfm.bundle_adjustment import (
     principal_point_std_px,
 )
 from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError, SfmInputError
+from sfm.focal_hypotheses import alternative_focal, fit_errors_sq, hypothesis_scores
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, posed_frames, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
@@ -122,6 +124,15 @@ class PipelineOptions:
     neighbour_vote: NeighbourVoteOptions = field(default_factory=NeighbourVoteOptions)
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
     focal_search: FocalSearchOptions = field(default_factory=FocalSearchOptions)
+    #: when the focal search's scores have a second basin scoring at most this factor times
+    #: the best, stages 2-7 run from that basin's focal too and the run fitting every
+    #: static observation better is kept (sfm.focal_hypotheses; 0: never). Eval clip 2
+    #: (orbit, 8,192 tracks): basins at 166 px (0.441 px^2) and 521 px (0.523), truth
+    #: 305 px; the run from 521 px ends at +0.2 %. The other seven clips' second basins
+    #: score 1.8x (clip 3) and 2.3x (clip 0) their best, or there is none.
+    focal_second_basin_max_score_ratio: float = 1.5
+    #: the two runs are compared on at most this many observations (every k-th track)
+    focal_hypothesis_max_observations: int = 100_000
     #: 'focal_search' (candidates scored by a subset reconstruction, see sfm.focal_search)
     #: or 'two_view' (Mendonca-Cipolla only, see sfm.self_calibration)
     self_calibration_method: str = "focal_search"
@@ -384,37 +395,133 @@ def _reconstruct(tracks, visible, image_size, static_weight, intrinsics,
     given = parse_intrinsics(intrinsics, W, H)
     # 1. self-calibration
     with run.stage("self_calibration"):
-        if given is not None:
-            camera, focal_source = given, "given"
-        elif "self_calibration" in run.skip:
-            camera = Camera.centred(W, H, opts.self_calibration.prior_focal_factor * max(W, H))
-            focal_source = "default"
-        else:
-            est = estimate_focal(ts, static, opts.self_calibration)
-            focal, source = est.focal_px, est.source
-            stats["self_calibration"] = {"two_view_focal_px": est.focal_px,
-                                         "two_view_source": est.source, "num_pairs": est.num_pairs,
-                                         "contrast": est.contrast}
-            # rotation-dominated clips (homography source): the search needs parallax
-            if opts.self_calibration_method == "focal_search" and est.source != "homography":
-                extra = (est.focal_px,) if est.source != "prior" else ()
+        camera, focal_source = _self_calibrate(ts, static, given, opts, run, stats)
+    alternative = _second_basin_focal(stats, focal_source, opts)
+    if not np.isfinite(alternative):
+        return _reconstruct_at(ts, static, camera, focal_source, given, opts, run, stats)
+    return _reconstruct_two_basins(ts, static, camera, alternative, given, opts, run, stats)
 
-                def subset(sub: TrackSet, cam: Camera, refine: bool) -> Reconstruction:
-                    if not in_worker():  # progress is the parent's to show
-                        run.report(0.5)  # lets the progress callback stop the search
-                    return _reconstruct_subset(sub, cam, refine, opts)
 
-                fs = search_focal(ts, static, subset, opts.focal_search, extra,
-                                  mapper=partial(parallel_map, workers=opts.workers))
-                stats["self_calibration"]["focal_search"] = {
-                    "candidates_px": fs.candidates_px.tolist(), "scores": fs.scores.tolist(),
-                    "best_index": fs.best_index, "refined": fs.refined}
-                if np.isfinite(fs.focal_px):
-                    focal, source = fs.focal_px, "focal_search"
-            camera = Camera.centred(W, H, focal)
-            focal_source = "self_calibrated" if source != "prior" else "default"
-            stats["self_calibration"].update(focal_px=focal, source=source)
+def _second_basin_focal(stats: dict, focal_source: str, opts: PipelineOptions) -> float:
+    """The focal of the focal search's second basin (sfm.focal_hypotheses), nan if none."""
+    search = stats.get("self_calibration", {}).get("focal_search")
+    if (search is None or focal_source != "self_calibrated"
+            or not opts.focal_second_basin_max_score_ratio > 0):
+        return float("nan")
+    return alternative_focal(np.array(search["candidates_px"]),
+                             np.array(search["scores"], dtype=np.float64),
+                             opts.focal_second_basin_max_score_ratio)
 
+
+def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
+                            alternative_px: float, given: Camera | None,
+                            opts: PipelineOptions, run: _Run, stats: dict) -> Reconstruction:
+    """Stages 2-7 from the self-calibrated camera and again from the focal search's second
+    basin (alternative_px); the run that fits every static observation better is kept."""
+    second_camera = Camera.centred(ts.width, ts.height, alternative_px)
+    second_stats = copy.deepcopy(stats)
+    # the recalibration trigger measures how far BA moves the focal from this start
+    second_stats["self_calibration"].update(focal_px=alternative_px,
+                                            source="focal_search_second_basin")
+    logger.info("focal search: a second basin at %.1f px; stages 2-7 run from both",
+                alternative_px)
+    try:
+        first = _reconstruct_at(ts, static, camera, "self_calibrated", given, opts, run, stats)
+    except SfmCancelled:
+        raise
+    except SfmError as err:  # the second basin may still give a reconstruction
+        logger.info("the run from the best basin failed (%s)", err)
+        try:
+            return _reconstruct_at(ts, static, second_camera, "self_calibrated", given, opts,
+                                   run, second_stats)
+        except SfmCancelled:
+            raise
+        except SfmError:
+            raise err from None
+    if first.status != "ok":  # no 3D path at the best basin's focal: nothing to compare
+        return first
+    try:
+        second = _reconstruct_at(ts, static, second_camera, "self_calibrated", given, opts,
+                                 run, second_stats)
+    except SfmCancelled:
+        raise
+    except SfmError as err:
+        first.stats["focal_hypotheses"] = {"start_px": [camera.fx, alternative_px],
+                                           "second_failed": str(err), "kept": 0}
+        return first
+    scores = np.full(2, np.nan)
+    if second.status == "ok":
+        with run.stage("final_triangulation"):
+            obs = ts.observations(_every_kth_track(static, opts.focal_hypothesis_max_observations))
+            tri_opts = replace(opts.triangulation, min_tri_angle_deg=0.0)
+            errors = np.stack([fit_errors_sq(r.cam_from_world, r.camera, obs, ts.num_tracks,
+                                             tri_opts) for r in (first, second)])
+            scores = hypothesis_scores(errors, opts.focal_search.truncation_px)
+    kept = 1 if scores[1] < scores[0] else 0  # nan compares False: the first stays
+    rec = (first, second)[kept]
+    rec.stats["focal_hypotheses"] = {
+        "start_px": [camera.fx, alternative_px], "focal_px": [first.camera.fx, second.camera.fx],
+        "status": [first.status, second.status], "scores": scores.tolist(), "kept": kept}
+    logger.info("focal hypotheses: f = %.1f / %.1f px score %.4f / %.4f px^2: keeping the %s",
+                first.camera.fx, second.camera.fx, scores[0], scores[1],
+                ("best basin's run", "second basin's run")[kept])
+    return rec
+
+
+def _every_kth_track(usable: np.ndarray, max_observations: int) -> np.ndarray:
+    """usable [N, T] bool thinned to every k-th track, k the smallest giving at most
+    max_observations observations (a camera or a fit score needs few of them)."""
+    every = int(np.ceil(usable.sum() / max(max_observations, 1)))
+    if every <= 1:
+        return usable
+    return usable & (np.arange(usable.shape[0]) % every == 0)[:, None]
+
+
+def _self_calibrate(ts: TrackSet, static: np.ndarray, given: Camera | None,
+                    opts: PipelineOptions, run: _Run, stats: dict) -> tuple[Camera, str]:
+    """Stage 1: the camera to start from and its focal's source ('given', 'default' or
+    'self_calibrated'); the two-view estimate and the focal search go into stats."""
+    W, H = ts.width, ts.height
+    if given is not None:
+        camera, focal_source = given, "given"
+    elif "self_calibration" in run.skip:
+        camera = Camera.centred(W, H, opts.self_calibration.prior_focal_factor * max(W, H))
+        focal_source = "default"
+    else:
+        est = estimate_focal(ts, static, opts.self_calibration)
+        focal, source = est.focal_px, est.source
+        stats["self_calibration"] = {"two_view_focal_px": est.focal_px,
+                                     "two_view_source": est.source, "num_pairs": est.num_pairs,
+                                     "contrast": est.contrast}
+        # rotation-dominated clips (homography source): the search needs parallax
+        if opts.self_calibration_method == "focal_search" and est.source != "homography":
+            extra = (est.focal_px,) if est.source != "prior" else ()
+
+            def subset(sub: TrackSet, cam: Camera, refine: bool) -> Reconstruction:
+                if not in_worker():  # progress is the parent's to show
+                    run.report(0.5)  # lets the progress callback stop the search
+                return _reconstruct_subset(sub, cam, refine, opts)
+
+            fs = search_focal(ts, static, subset, opts.focal_search, extra,
+                              mapper=partial(parallel_map, workers=opts.workers))
+            stats["self_calibration"]["focal_search"] = {
+                "candidates_px": fs.candidates_px.tolist(), "scores": fs.scores.tolist(),
+                "best_index": fs.best_index, "refined": fs.refined}
+            if np.isfinite(fs.focal_px):
+                focal, source = fs.focal_px, "focal_search"
+        camera = Camera.centred(W, H, focal)
+        focal_source = "self_calibrated" if source != "prior" else "default"
+        stats["self_calibration"].update(focal_px=focal, source=source)
+
+    return camera, focal_source
+
+
+def _reconstruct_at(ts: TrackSet, static: np.ndarray, camera: Camera, focal_source: str,
+                    given: Camera | None, opts: PipelineOptions, run: _Run, stats: dict
+                    ) -> Reconstruction:
+    """Stages 2-7 from the camera of stage 1 (static [N, T]: the usable observations)."""
+    W, H = ts.width, ts.height
+    T, N = ts.num_frames, ts.num_tracks
     passes = opts.max_calibration_passes if focal_source == "self_calibrated" else 1
     rejected = np.zeros(N, bool)  # tracks dropped after BA (see _reject_tracks)
     # the state after each pass that got through BA: a recalibration pass whose
@@ -706,11 +813,8 @@ def _refit_camera(ts: TrackSet, static: np.ndarray, R: np.ndarray, t: np.ndarray
     every static track (static [N, T]), however little parallax it has; the given camera
     when that BA's focal is not credible (outside the focal search's field of view)."""
     posed = posed_frames(R, t)
-    usable = static & posed[None, :]
-    every = int(np.ceil(usable.sum() / max(opts.camera_refit_max_observations, 1)))
-    if every > 1:
-        usable = usable & (np.arange(ts.num_tracks) % every == 0)[:, None]
-    obs = ts.observations(usable)
+    obs = ts.observations(_every_kth_track(static & posed[None, :],
+                                           opts.camera_refit_max_observations))
     tri = triangulate_tracks(R, t, camera.K, obs, ts.num_tracks,
                              replace(opts.triangulation, min_tri_angle_deg=0.0), k1=camera.k1)
     ba_opts = replace(_ba_options(opts, None), stall_tolerance=opts.camera_refit_stall_tolerance,

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import pose_errors
@@ -318,3 +320,58 @@ def test_the_recalibration_pass_holds_the_refitted_camera(monkeypatch):
     assert abs(rec.camera.fx / clip.K[0, 0] - 1) < 0.02
     rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
     assert rot < 0.3 and cmax < 0.01
+
+
+def _search_with_two_basins(monkeypatch, best_px: float, second_px: float) -> None:
+    """The focal search made to answer best_px, with a second basin at second_px."""
+    import sfm.pipeline as pipeline
+    from sfm.focal_search import FocalSearchResult
+
+    between = float(np.sqrt(best_px * second_px))
+    candidates = np.sort([best_px, between, second_px])
+    scores = np.where(candidates == best_px, 0.5, np.where(candidates == between, 2.0, 0.6))
+    monkeypatch.setattr(pipeline, "search_focal", lambda *a, **k: FocalSearchResult(
+        best_px, candidates, scores, int(np.argmin(scores)), False))
+
+
+def _held_focal_runs(monkeypatch, best: float, second: float):
+    """A noisy orbit clip with outliers and mislabels, run with BA holding the camera (each
+    run ends at the focal it starts from) from a search with basins at best and second
+    times the true focal. Returns (clip, reconstruction)."""
+    import sfm.pipeline as pipeline
+
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=4)
+    _search_with_two_basins(monkeypatch, best * clip.K[0, 0], second * clip.K[0, 0])
+    ba_options = pipeline._ba_options
+    monkeypatch.setattr(pipeline, "_ba_options", lambda *a: replace(
+        ba_options(*a), refine_focal=False, refine_principal_point=False))
+    return clip, _run(clip, labels=labels, tracks=xy)
+
+
+def test_the_second_basin_run_is_kept_when_it_fits_better(monkeypatch):
+    clip, rec = _held_focal_runs(monkeypatch, 0.75, 1.0)
+    true_f = clip.K[0, 0]
+    hyp = rec.stats["focal_hypotheses"]
+    assert hyp["start_px"] == [0.75 * true_f, true_f]
+    assert hyp["status"] == ["ok", "ok"] and hyp["scores"][1] < 0.9 * hyp["scores"][0]
+    assert hyp["kept"] == 1 and rec.camera.fx == true_f
+    assert rec.stats["self_calibration"]["source"] == "focal_search_second_basin"
+    rot, cmax, _ = pose_errors(rec.world_from_cam, clip.world_from_cam)
+    assert rot < 0.3 and cmax < 0.01
+
+
+def test_the_best_basin_run_stays_when_the_second_fits_worse(monkeypatch):
+    clip, rec = _held_focal_runs(monkeypatch, 1.0, 1.6)
+    hyp = rec.stats["focal_hypotheses"]
+    assert hyp["kept"] == 0 and hyp["scores"][0] < 0.9 * hyp["scores"][1]
+    assert rec.camera.fx == clip.K[0, 0]
+    assert rec.stats["self_calibration"]["source"] == "focal_search"
+
+
+def test_no_second_run_without_a_second_basin_within_the_ratio(monkeypatch):
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    _search_with_two_basins(monkeypatch, clip.K[0, 0], 1.6 * clip.K[0, 0])  # 0.6 vs 0.5
+    rec = _run(clip, options=PipelineOptions(focal_second_basin_max_score_ratio=1.1))
+    assert rec.status == "ok" and "focal_hypotheses" not in rec.stats
