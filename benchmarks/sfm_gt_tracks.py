@@ -229,6 +229,9 @@ def run_accuracy(clips: list, seed: int, only: list[int] | None = None) -> list[
             "focal_px": rec.camera.fx,
             "principal_point_err_px": [rec.camera.cx - clip.K[0, 2], rec.camera.cy - clip.K[1, 2]],
             "num_rejected_tracks": rec.stats.get("num_rejected_tracks"),
+            # which self-calibration paths ran (None: not on this clip)
+            "camera_refit": rec.stats.get("camera_refit"),
+            "focal_hypotheses": rec.stats.get("focal_hypotheses"),
         }
         row["extent_over_depth"] = ext / depth
         row["all_registered"] = bool(rec.registered.all())

@@ -425,29 +425,21 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                                             source="focal_search_second_basin")
     logger.info("focal search: a second basin at %.1f px; stages 2-7 run from both",
                 alternative_px)
-    try:
-        first = _reconstruct_at(ts, static, camera, "self_calibrated", given, opts, run, stats)
-    except SfmCancelled:
-        raise
-    except SfmError as err:  # the second basin may still give a reconstruction
-        logger.info("the run from the best basin failed (%s)", err)
-        try:
-            return _reconstruct_at(ts, static, second_camera, "self_calibrated", given, opts,
-                                   run, second_stats)
-        except SfmCancelled:
-            raise
-        except SfmError:
-            raise err from None
+    first = _attempt_at(ts, static, camera, given, opts, run, stats)
+    if isinstance(first, SfmError):  # the second basin may still give a reconstruction
+        logger.info("the run from the best basin failed (%s)", first)
+        second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
+        if isinstance(second, SfmError):
+            raise first
+        second.stats["focal_hypotheses"] = {"start_px": [camera.fx, alternative_px],
+                                            "first_failed": str(first), "kept": 1}
+        return second
     if first.status != "ok":  # no 3D path at the best basin's focal: nothing to compare
         return first
-    try:
-        second = _reconstruct_at(ts, static, second_camera, "self_calibrated", given, opts,
-                                 run, second_stats)
-    except SfmCancelled:
-        raise
-    except SfmError as err:
+    second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
+    if isinstance(second, SfmError):
         first.stats["focal_hypotheses"] = {"start_px": [camera.fx, alternative_px],
-                                           "second_failed": str(err), "kept": 0}
+                                           "second_failed": str(second), "kept": 0}
         return first
     scores = np.full(2, np.nan)
     if second.status == "ok":
@@ -466,6 +458,18 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                 first.camera.fx, second.camera.fx, scores[0], scores[1],
                 ("best basin's run", "second basin's run")[kept])
     return rec
+
+
+def _attempt_at(ts: TrackSet, static: np.ndarray, camera: Camera, given: Camera | None,
+                opts: PipelineOptions, run: _Run, stats: dict) -> Reconstruction | SfmError:
+    """`_reconstruct_at` from a self-calibrated camera, its SfmError returned, not raised
+    (SfmCancelled is still raised)."""
+    try:
+        return _reconstruct_at(ts, static, camera, "self_calibrated", given, opts, run, stats)
+    except SfmCancelled:
+        raise
+    except SfmError as err:
+        return err
 
 
 def _every_kth_track(usable: np.ndarray, max_observations: int) -> np.ndarray:

@@ -375,3 +375,32 @@ def test_no_second_run_without_a_second_basin_within_the_ratio(monkeypatch):
     _search_with_two_basins(monkeypatch, clip.K[0, 0], 1.6 * clip.K[0, 0])  # 0.6 vs 0.5
     rec = _run(clip, options=PipelineOptions(focal_second_basin_max_score_ratio=1.1))
     assert rec.status == "ok" and "focal_hypotheses" not in rec.stats
+
+
+def test_a_failed_best_basin_run_leaves_the_second_basin_run(monkeypatch):
+    import sfm.pipeline as pipeline
+    from sfm import SfmError
+
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    _search_with_two_basins(monkeypatch, 0.8 * clip.K[0, 0], clip.K[0, 0])
+    real = pipeline._reconstruct_at
+    calls = []
+
+    def first_fails(*args, fail_all=False):
+        calls.append(args[2].fx)
+        if len(calls) == 1 or fail_all:
+            raise SfmError(f"spoiled run {len(calls)}")
+        return real(*args)
+
+    monkeypatch.setattr(pipeline, "_reconstruct_at", first_fails)
+    rec = _run(clip)
+    assert calls == [0.8 * clip.K[0, 0], clip.K[0, 0]]
+    assert rec.status == "ok" and rec.stats["focal_hypotheses"]["kept"] == 1
+    assert rec.stats["focal_hypotheses"]["first_failed"] == "spoiled run 1"
+    # both fail: the best basin's error is the one reported
+    calls.clear()
+    monkeypatch.setattr(pipeline, "_reconstruct_at",
+                        lambda *args: first_fails(*args, fail_all=True))
+    with pytest.raises(SfmError, match="spoiled run 1"):
+        _run(clip)
+    assert len(calls) == 2
