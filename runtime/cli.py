@@ -68,6 +68,13 @@ def _print_summary(result, out: Path) -> None:
               f"{s['focal_held_free_fov_deg'][0]:.1f} deg view, outside the plausible range; "
               "it is held at the self-calibration's estimate, which may be off (pass "
               "--intrinsics if you know them)")
+    hyp = s.get("sfm_focal_hypotheses")
+    if hyp and "scores" in hyp:
+        kept = hyp["kept"]
+        print(f"note: two focal lengths fit the first frames about equally well; the "
+              f"reconstruction ran from {hyp['start_px'][0]:.0f} and {hyp['start_px'][1]:.0f} "
+              f"px and kept the one that fits every static track better (ended at "
+              f"{hyp['focal_px'][kept]:.0f} px against {hyp['focal_px'][1 - kept]:.0f} px)")
     if s.get("static_cloud") == "sfm_points":
         print("note: no frame's depth fits the reconstruction; the static cloud is the "
               "triangulated tracks only")

@@ -148,6 +148,16 @@ def _as_frame_source(source, fps: float | None, stride: int, max_frames: int | N
     return (rgb(a) for a in arrays), len(arrays), float(fps or 30.0), (w, h), read_size, "frames"
 
 
+def _focal_hypotheses_in(hypotheses: dict, scale: float) -> dict:
+    """The SfM's focal hypotheses (sfm.pipeline stats) with their focals, SfM pixels, times
+    scale: in input pixels, as the reported intrinsics."""
+    out = dict(hypotheses)
+    for key in ("start_px", "focal_px"):
+        if key in out:
+            out[key] = [round(float(f) * scale, 2) for f in out[key]]
+    return out
+
+
 def _scale_intrinsics(intrinsics: tuple[float, float, float, float], from_size: tuple[int, int],
                       to_size: tuple[int, int]) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of a camera in from_size pixels, for the image resized to to_size
@@ -306,6 +316,9 @@ class Pipeline:
         if rec.stats.get("focal_held"):  # BA's free focal left the plausible range
             info["focal_held_free_fov_deg"] = [round(h["fov_deg"], 2)
                                                for h in rec.stats["focal_held"]]
+        if rec.stats.get("focal_hypotheses"):  # the SfM also ran from a second focal
+            info["sfm_focal_hypotheses"] = _focal_hypotheses_in(
+                rec.stats["focal_hypotheses"], input_size[0] / read_size[0])
         return Result(image_size=tuple(input_size), fps=fps, world_from_cam=rec.world_from_cam,
                       registered=rec.registered, intrinsics=intrinsics, status=rec.status,
                       message=rec.message, tracks=tracks, visible=stream.visible,

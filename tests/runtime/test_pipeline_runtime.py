@@ -183,3 +183,26 @@ def test_a_held_focal_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
     assert result.summary()["focal_held_free_fov_deg"] == [7.87]
     _print_summary(result, tmp_path)
     assert "a 7.9 deg view, outside the plausible range" in capsys.readouterr().out
+
+
+def test_a_second_focal_hypothesis_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
+    # the SfM ran from two focals (sfm's own tests make it happen); here: that the run's
+    # summary and the CLI's note say so
+    import sfm
+    from runtime.cli import _print_summary
+
+    real = sfm.reconstruct
+
+    def two_basins(*args, **kwargs):
+        rec = real(*args, **kwargs)
+        rec.stats["focal_hypotheses"] = {"start_px": [166.3, 520.8],
+                                         "focal_px": [182.6, 305.0], "status": ["ok", "ok"],
+                                         "scores": [0.6158, 0.4876], "kept": 1}
+        return rec
+
+    monkeypatch.setattr(sfm, "reconstruct", two_basins)
+    result = _lk_pipeline(fuse=False).run(easy_clip.frames[:16], fps=24, progress=False)
+    assert result.summary()["sfm_focal_hypotheses"]["kept"] == 1
+    _print_summary(result, tmp_path)
+    out = capsys.readouterr().out
+    assert "ran from 166 and 521 px" in out and "ended at 305 px against 183 px" in out
