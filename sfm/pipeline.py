@@ -13,6 +13,10 @@
                             and BA run again
     7. final_triangulation  every static track against the final cameras, inlier flags
 
+When the focal search's scores have a second basin nearly as good as the best, stages 2-7
+run from both focals and the run fitting every static observation better is kept
+(sfm.focal_hypotheses).
+
 `PipelineOptions.skip` names stages to skip: self_calibration (use the focal prior),
 triangulation (BA starts from the positioning points), bundle_adjustment. The others are
 needed by every later stage.
