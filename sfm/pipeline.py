@@ -429,21 +429,20 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                                             source="focal_search_second_basin")
     logger.info("focal search: a second basin at %.1f px; stages 2-7 run from both",
                 alternative_px)
+    starts = {"start_px": [camera.fx, alternative_px]}
     first = _attempt_at(ts, static, camera, given, opts, run, stats)
     if isinstance(first, SfmError):  # the second basin may still give a reconstruction
         logger.info("the run from the best basin failed (%s)", first)
         second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
         if isinstance(second, SfmError):
             raise first
-        second.stats["focal_hypotheses"] = {"start_px": [camera.fx, alternative_px],
-                                            "first_failed": str(first), "kept": 1}
+        second.stats["focal_hypotheses"] = {**starts, "first_failed": str(first), "kept": 1}
         return second
     if first.status != "ok":  # no 3D path at the best basin's focal: nothing to compare
         return first
     second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
     if isinstance(second, SfmError):
-        first.stats["focal_hypotheses"] = {"start_px": [camera.fx, alternative_px],
-                                           "second_failed": str(second), "kept": 0}
+        first.stats["focal_hypotheses"] = {**starts, "second_failed": str(second), "kept": 0}
         return first
     scores = np.full(2, np.nan)
     if second.status == "ok":
@@ -456,7 +455,7 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
     kept = 1 if scores[1] < scores[0] else 0  # nan compares False: the first stays
     rec = (first, second)[kept]
     rec.stats["focal_hypotheses"] = {
-        "start_px": [camera.fx, alternative_px], "focal_px": [first.camera.fx, second.camera.fx],
+        **starts, "focal_px": [first.camera.fx, second.camera.fx],
         "status": [first.status, second.status], "scores": scores.tolist(), "kept": kept}
     logger.info("focal hypotheses: f = %.1f / %.1f px score %.4f / %.4f px^2: keeping the %s",
                 first.camera.fx, second.camera.fx, scores[0], scores[1],
