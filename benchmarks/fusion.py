@@ -72,6 +72,7 @@ from metrics.cloud import (  # noqa: E402
 )
 from runtime.depth_correction import CorrectionOptions  # noqa: E402
 from runtime.fusion import FusionOptions, backproject, read_ply  # noqa: E402
+from runtime.multiview_depth import ConsistencyOptions  # noqa: E402
 from runtime.photometric_depth import PhotometricOptions  # noqa: E402
 from runtime.scene_fusion import FusionInputs, fuse_inputs, mask_radius_for  # noqa: E402
 
@@ -361,6 +362,20 @@ def render_saved(out_dir: Path, png: Path) -> None:
                   f"{len(aligned)} of {inputs.frames.shape[0]} frames", view_frame=mid)
 
 
+def consistency_option(text: str | None) -> ConsistencyOptions | None:
+    """--consistency: None (the default's), 'off', or 'REL_TOL,MIN_AGREEING[,avg]'."""
+    if text is None:
+        return FusionOptions.consistency
+    if text == "off":
+        return None
+    parts = text.split(",")
+    try:
+        return ConsistencyOptions(rel_tol=float(parts[0]), min_agreeing=int(parts[1]),
+                                  average=len(parts) > 2 and parts[2] == "avg")
+    except (ValueError, IndexError) as err:
+        raise BenchmarkError(f"--consistency {text!r}: {err}") from None
+
+
 # --- main --------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -394,6 +409,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-views", type=int, default=FusionOptions.min_views)
     parser.add_argument("--no-photometric", action="store_true",
                         help="no plane-sweep refinement of the aligned depth")
+    parser.add_argument("--offsets", default=None,
+                        help="plane sweep neighbour frames, comma list (default "
+                             f"{','.join(map(str, PhotometricOptions.offsets))})")
+    parser.add_argument("--prior-check-parallax", type=float,
+                        default=PhotometricOptions.prior_check_parallax,
+                        help="plane sweep: parallax of the matches that measure the prior's "
+                             "error (0: off)")
+    parser.add_argument("--consistency", default=None,
+                        help="multi-view depth check before static fusion: "
+                             "'off' or REL_TOL,MIN_AGREEING[,avg] (default: FusionOptions')")
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fusion.json"))
     parser.add_argument("--render-synth", type=Path, default=None,
@@ -424,8 +449,12 @@ def main(argv: list[str] | None = None) -> int:
                                     prior_points=args.correction_prior)
                                 if args.correction_sigma > 0 else None,
                                 photometric=None if args.no_photometric
-                                else PhotometricOptions(),
-                                static_method=args.static_method, min_views=args.min_views)
+                                else PhotometricOptions(
+                                    **({} if args.offsets is None else {"offsets": tuple(
+                                        int(v) for v in args.offsets.split(","))}),
+                                    prior_check_parallax=args.prior_check_parallax),
+                                static_method=args.static_method, min_views=args.min_views,
+                                consistency=consistency_option(args.consistency))
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")

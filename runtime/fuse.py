@@ -23,6 +23,7 @@ from sfm.parallel import default_workers
 
 from .depth_correction import CorrectionOptions
 from .fusion import FusionOptions, write_ply
+from .multiview_depth import ConsistencyOptions
 from .photometric_depth import PhotometricOptions
 from .scene_fusion import (
     FusionInputsMissing,
@@ -110,6 +111,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-photometric", action="store_true",
                    help="no plane-sweep refinement of the aligned depth against "
                         "neighbour frames (faster, less accurate)")
+    p.add_argument("--consistency-tol", type=float,
+                   default=d.consistency.rel_tol if d.consistency else 0.0,
+                   help="fuse only static depth that neighbour frames' depth confirms to "
+                        "within this relative difference (0: no check)")
+    p.add_argument("--consistency-views", type=int,
+                   default=d.consistency.min_agreeing if d.consistency else 2,
+                   help="neighbour frames that must confirm a pixel's depth")
     p.add_argument("--correction-sigma", type=float,
                    default=d.correction.sigma_spacings if d.correction else 0.0,
                    help="correct each aligned depth map towards its static SfM points: "
@@ -145,7 +153,11 @@ def main(argv: list[str] | None = None) -> int:
                                     sigma_spacings=args.correction_sigma)
                                     if args.correction_sigma != 0 else None),
                                 photometric=None if args.no_photometric
-                                else PhotometricOptions())
+                                else PhotometricOptions(),
+                                consistency=(ConsistencyOptions(
+                                    rel_tol=args.consistency_tol,
+                                    min_agreeing=args.consistency_views)
+                                    if args.consistency_tol > 0 else None))
         inputs = load_fusion_inputs(out_dir)
     except (FusionInputsMissing, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

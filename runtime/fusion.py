@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .depth_correction import CorrectionOptions
+from .multiview_depth import ConsistencyOptions
 from .photometric_depth import PhotometricOptions
 
 if TYPE_CHECKING:
@@ -63,6 +64,8 @@ class FusionOptions:
     #   one scale and shift per frame only
     photometric: PhotometricOptions | None = PhotometricOptions()  # then refined by a local
     #   plane sweep against neighbour frames (runtime/photometric_depth.py); None: off
+    consistency: ConsistencyOptions | None = None  # the static part fused from depth
+    #   that neighbour frames' depth confirms (runtime/multiview_depth.py); None: off
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
     #                         memory stays bounded on long clips (the grid grows with the
     #                         surface it has seen; the legacy volume of one 48-frame 320x240
@@ -236,9 +239,10 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
             progress(1)
         if grid is None:
             grid = _new_grid(voxel)
-        keep = _fusable(depths[i], static_masks[i], world_from_cam[i], depth_max, options)
+        frame_depth = depths[i]  # read once: it may be computed on access (CheckedDepths)
+        keep = _fusable(frame_depth, static_masks[i], world_from_cam[i], depth_max, options)
         if keep is not None and keep.any():  # the grid refuses a frame touching no block
-            depth = o3d.t.geometry.Image(o3c.Tensor(np.where(keep, depths[i], 0.0)
+            depth = o3d.t.geometry.Image(o3c.Tensor(np.where(keep, frame_depth, 0.0)
                                                     .astype(np.float32)))
             color = o3d.t.geometry.Image(o3c.Tensor(frames[i].astype(np.float32) / 255.0))
             extrinsic = o3c.Tensor(np.linalg.inv(world_from_cam[i]))
@@ -290,9 +294,10 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
     for i in range(t):
         if progress is not None:
             progress(1)
-        keep = _fusable(depths[i], static_masks[i], world_from_cam[i], depth_max, options)
+        frame_depth = depths[i]  # read once: it may be computed on access (CheckedDepths)
+        keep = _fusable(frame_depth, static_masks[i], world_from_cam[i], depth_max, options)
         if keep is not None and keep.any():
-            pts, pix = backproject(depths[i], K, world_from_cam[i], keep)
+            pts, pix = backproject(frame_depth, K, world_from_cam[i], keep)
             rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
             values = np.column_stack([pts, rgb, np.ones(len(pts))])
             k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64), values)

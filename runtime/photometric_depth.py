@@ -33,7 +33,9 @@ from .depth_correction import sample_nearest
 MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
 
 __all__ = ["PhotometricOptions", "refine_depth_photometric", "neighbour_frames",
-           "plane_sweep_frame"]
+           "plane_sweep_frame", "measured_prior_sigma"]
+
+MIN_CHECK_PIXELS = 50  # high-parallax matches a frame needs to measure its prior's error
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,8 @@ class PhotometricOptions:
     #   expansion, far background); above it the parallax sets the match's uncertainty
     match_px: float = 0.3  # matching error in px, where a frame's SfM points cannot tell
     coarse_scale: float = 0.5  # the coarse search on frames resized by this (1: full size)
+    prior_check_parallax: float = 4.0  # matches with at least this parallax measure the
+    #   prior's error over the whole frame (`measured_prior_sigma`); 0: trust prior_sigma
 
     def __post_init__(self) -> None:
         if not self.offsets or 0 in self.offsets:
@@ -64,6 +68,9 @@ class PhotometricOptions:
                              f"{self.window_px}")
         if not (self.search_rel > 0 and self.max_cost > 0 and self.best_of >= 1):
             raise ValueError("search_rel and max_cost must be positive, best_of >= 1")
+        if self.prior_check_parallax < 0:
+            raise ValueError(f"prior_check_parallax must be >= 0, got "
+                             f"{self.prior_check_parallax}")
         if not 0 < self.coarse_scale <= 1:
             raise ValueError(f"coarse_scale must be in (0, 1], got {self.coarse_scale}")
 
@@ -266,6 +273,26 @@ def _match_px(refined: np.ndarray, take: np.ndarray, parallax: np.ndarray,
     return float(np.median(px)) if len(px) >= MIN_ERROR_POINTS else default
 
 
+def measured_prior_sigma(log_prior: np.ndarray, log_match: np.ndarray,
+                         match_sigma: np.ndarray) -> float:
+    """The prior's error (log depth) over a frame, measured where the sweep is precise:
+    log_prior, log_match [M] the two log depths and match_sigma [M] the match's own error
+    at those pixels. The median absolute deviation of their difference holds both errors,
+    so the match's share is taken out. NaN with fewer than MIN_CHECK_PIXELS, and where the
+    difference is not clearly (twice in variance) more than the match's own error: then it
+    cannot tell the prior's error from zero. A median of absolute errors, not a standard
+    deviation: the prior's and the match's other sigmas are such medians too, and the
+    blend weighs them against each other."""
+    if len(log_prior) < MIN_CHECK_PIXELS:
+        return float("nan")
+    diff = log_prior - log_match
+    spread = float(np.median(np.abs(diff - np.median(diff))))
+    own = float(np.median(match_sigma ** 2))
+    if not spread ** 2 > 2 * own:
+        return float("nan")
+    return float(np.sqrt(spread ** 2 - own))
+
+
 class _GreyWindow:
     """Grey float32 frames converted on first use and dropped once the sweep has passed
     them: a whole clip's would be 0.7 GB at 1,000 frames of 480x360."""
@@ -341,6 +368,17 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
         if prior_sigma is not None:
             sigma_p = prior_sigma(t)[take]
             sigma_m = match_px / np.maximum(parallax[take], 1e-6)
+            if options.prior_check_parallax > 0:
+                # the prior's sigma comes from its SfM points, which sit on the corners
+                # the correction was fitted to; between them a network's depth is off by
+                # 3x more (eval clip 0: 6.4 % measured, 2.1 % estimated), and the blend
+                # then keeps it
+                check = parallax[take] >= options.prior_check_parallax
+                measured = measured_prior_sigma(np.log(depths[t][take][check]),
+                                                np.log(refined[take][check]),
+                                                sigma_m[check])
+                if np.isfinite(measured):
+                    sigma_p = np.maximum(sigma_p, measured)
             w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
         blended = np.array(depths[t], np.float32, copy=True)
         blended[take] = np.exp((1 - w_match) * np.log(blended[take].astype(np.float64))

@@ -45,6 +45,7 @@ from .fusion import (
     fuse_static_points,
     median_depth,
 )
+from .multiview_depth import CheckedDepths
 from .photometric_depth import refine_depth_photometric
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
@@ -237,19 +238,24 @@ def mask_radius_for(visible: np.ndarray, work_size: tuple[int, int]) -> float:
 def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.ndarray,
                K: np.ndarray, world_from_cam: np.ndarray,
                options: FusionOptions | None = None,
-               progress: Progress | None = None) -> SceneCloud:
-    """Static TSDF cloud plus per-frame dynamic points of a reconstructed clip.
+               progress: Progress | None = None,
+               static_depths: np.ndarray | CheckedDepths | None = None) -> SceneCloud:
+    """Static cloud plus per-frame dynamic points of a reconstructed clip.
 
     frames [T, h, w, 3] uint8 RGB; aligned_depths [T, h, w] (NaN = none); dyn_masks
-    [T, h, w] bool; K [3, 3] at the work resolution; world_from_cam [T, 4, 4].
-    progress(n) after each frame of each pass (2 T in all with dynamic points, else T).
+    [T, h, w] bool; K [3, 3] at the work resolution; world_from_cam [T, 4, 4];
+    static_depths [T, h, w]: the depth the static part is fused from, when it is not
+    aligned_depths (the multi-view check drops movers, whose points come from
+    aligned_depths). progress(n) after each frame of each pass (2 T in all with dynamic
+    points, else T).
     """
     options = options or FusionOptions()
+    static_depths = aligned_depths if static_depths is None else static_depths
     # NaN depth is skipped per frame inside: no whole-clip masks or copies here (1,000
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
     median = median_depth(aligned_depths)
     fuse = fuse_static_points if options.static_method == "voxels" else fuse_static
-    static_pts, static_col = fuse(frames, aligned_depths, ~dyn_masks, K, world_from_cam,
+    static_pts, static_col = fuse(frames, static_depths, ~dyn_masks, K, world_from_cam,
                                   options, progress, median=median)
     if len(static_pts) and np.isfinite(median):
         static_pts, static_col = clean_cloud(static_pts, static_col,
@@ -339,8 +345,10 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                                               points=points, prior_sigma=prior_sigma,
                                               progress=progress, in_place=True,
                                               workers=workers)
+    checked = None if options.consistency is None else CheckedDepths(
+        aligned, inputs.K, world_from_cam, options.consistency)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
-                       progress)
+                       progress, static_depths=checked)
     return cloud, aligned, fit
 
 

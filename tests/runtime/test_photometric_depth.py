@@ -9,6 +9,7 @@ import pytest
 
 from runtime.photometric_depth import (
     PhotometricOptions,
+    measured_prior_sigma,
     neighbour_frames,
     refine_depth_photometric,
 )
@@ -115,6 +116,41 @@ def test_the_prior_is_kept_where_it_beats_the_match_at_the_sfm_points():
     assert np.median(np.abs(out[2, 8:-8, 8:-8] / Z - 1)) < 0.01
 
 
+def test_a_prior_that_claims_too_much_is_caught_by_the_matches():
+    frames, K, poses = _scene()
+    ys, xs = np.mgrid[10:H - 10:6, 10:W - 10:6]
+    xy = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    points = [(xy, np.full(len(xy), Z))] * 5
+    masks = np.zeros((5, H, W), bool)
+    # 15 % off between the SfM points while its sigma (from the points) says 0.1 %: the
+    # high-parallax matches measure the real error and take over
+    bad = np.full((5, H, W), Z * 1.15, np.float32)
+    bad[:, :, W // 2:] = Z / 1.15
+    claimed = dict(points=points, prior_sigma=lambda t: np.full((H, W), 0.001))
+    checked = replace(OPTIONS, prior_check_parallax=1.0)
+    out, weight = refine_depth_photometric(frames, bad, K, poses, masks, checked, **claimed)
+    assert weight[2] > 0.9
+    assert np.median(np.abs(out[2, 8:-8, 8:-8] / Z - 1)) < 0.02
+    # without the check the prior's own word is taken
+    unchecked = replace(OPTIONS, prior_check_parallax=0.0)
+    out, weight = refine_depth_photometric(frames, bad, K, poses, masks, unchecked, **claimed)
+    assert weight[2] < 0.5
+    assert np.median(np.abs(out[2, 8:-8, 8:-8] / Z - 1)) > 0.05
+
+
+def test_measured_prior_sigma_takes_the_match_error_out():
+    rng = np.random.default_rng(0)
+    n = 200_000
+    truth = rng.uniform(0, 2, n)
+    prior = truth + rng.normal(0, 0.05, n)
+    match = truth + rng.normal(0, 0.02, n)
+    own = np.full(n, 0.6745 * 0.02)  # medians of absolute errors, like the other sigmas
+    assert measured_prior_sigma(prior, match, own) == pytest.approx(0.6745 * 0.05, rel=0.03)
+    # a prior no worse than the match: nothing to tell, NaN (the given sigma stays)
+    assert np.isnan(measured_prior_sigma(truth + rng.normal(0, 0.01, n), match, own))
+    assert np.isnan(measured_prior_sigma(prior[:10], match[:10], own[:10]))
+
+
 def test_neighbours_and_bad_input():
     usable = np.array([True, True, False, True, True])
     assert neighbour_frames(1, usable, (-2, -1, 1, 2)) == [0, 3]
@@ -128,3 +164,5 @@ def test_neighbours_and_bad_input():
         PhotometricOptions(window_px=4)
     with pytest.raises(ValueError, match="coarse_scale"):
         PhotometricOptions(coarse_scale=0.0)
+    with pytest.raises(ValueError, match="prior_check_parallax"):
+        PhotometricOptions(prior_check_parallax=-1.0)

@@ -1,0 +1,139 @@
+"""Aligned depth maps checked against each other: a pixel's depth is kept where the depth
+maps of neighbour frames put a surface at the same place, and can be moved to their mean.
+
+The depth of one frame is a network's guess refined by a plane sweep, wrong in places by
+5-40 % (eval clip 0: 9 % median); independent frames are wrong in different places. This is
+the geometric-consistency step of multi-view stereo fusion (as in COLMAP's stereo fusion):
+every pixel is back-projected, moved into each neighbour camera and compared with that
+neighbour's depth under it. Hand-written on numpy (a few array passes per neighbour) because
+Open3D has no such filter and COLMAP's needs its own dense workspace.
+
+Conventions: pixels x right / y down, pixel centres on integers, OpenCV camera axes,
+world_from_cam camera-to-world, depth = z-depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ConsistencyOptions", "CheckedDepths", "neighbour_depth_ratios",
+           "consistent_depth", "filter_depths_multiview", "pixel_rays"]
+
+
+@dataclass(frozen=True)
+class ConsistencyOptions:
+    """Settings of the multi-view depth check."""
+
+    offsets: tuple[int, ...] = (-16, -8, -4, -2, 2, 4, 8, 16)  # neighbour frames
+    rel_tol: float = 0.02  # a neighbour agrees when its depth is within this x the depth
+    min_agreeing: int = 2  # neighbours that must agree for a pixel to be kept
+    average: bool = True  # move a kept pixel's depth to the mean of it and its agreeing
+    #                       neighbours'
+
+    def __post_init__(self) -> None:
+        if not self.offsets or 0 in self.offsets:
+            raise ValueError(f"offsets must be non-empty and non-zero, got {self.offsets}")
+        if not self.rel_tol > 0:
+            raise ValueError(f"rel_tol must be positive, got {self.rel_tol}")
+        if not 0 <= self.min_agreeing <= len(self.offsets):
+            raise ValueError(f"min_agreeing must be in [0, {len(self.offsets)}], got "
+                             f"{self.min_agreeing}")
+
+
+def pixel_rays(K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Camera rays K^-1 (x, y, 1) of every pixel of an image of size (w, h): [3, h w]."""
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w]
+    return np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))
+
+
+def neighbour_depth_ratios(depth: np.ndarray, K: np.ndarray, cam_from_world_n: np.ndarray,
+                           world_from_cam: np.ndarray, depth_n: np.ndarray,
+                           rays: np.ndarray | None = None) -> np.ndarray:
+    """For each pixel of depth [h, w] (one frame, world_from_cam [4, 4]), the neighbour's
+    depth under its projection over the depth it should have there: [h, w], 1 where the two
+    frames agree exactly, NaN where the point falls outside the neighbour, behind it, or on
+    no depth (depth_n [h, w], cam_from_world_n [4, 4]; nearest pixel, so that depth edges
+    are not blurred into the surfaces either side). rays: `pixel_rays(K, (w, h))`."""
+    h, w = depth.shape
+    rays = pixel_rays(K, (w, h)) if rays is None else rays
+    rel = cam_from_world_n @ world_from_cam
+    cam = (rel[:3, :3] @ rays) * depth.ravel() + rel[:3, 3:4]  # [3, hw] in the neighbour
+    z = cam[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(K[0, 0] * cam[0] / z + K[0, 2])
+        v = np.rint(K[1, 1] * cam[1] / z + K[1, 2])
+    ok = (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)  # False on NaN
+    ratio = np.full(h * w, np.nan)
+    ratio[ok] = depth_n[v[ok].astype(np.int64), u[ok].astype(np.int64)] / z[ok]
+    return ratio.reshape(h, w)
+
+
+def consistent_depth(depth: np.ndarray, ratios: list[np.ndarray],
+                     options: ConsistencyOptions) -> np.ndarray:
+    """One frame's depth [h, w] after the check: NaN where fewer than options.min_agreeing
+    of the neighbour ratios (each [h, w], see `neighbour_depth_ratios`) lie within
+    options.rel_tol of 1, elsewhere (options.average) scaled by the mean of 1 and the
+    agreeing ratios (not their median: values this close hardly differ, and a per-pixel
+    median over the neighbours cost more than the projections)."""
+    if not ratios:
+        return depth.copy() if options.min_agreeing == 0 else np.full_like(depth, np.nan)
+    count = np.zeros(depth.shape)
+    total = np.ones(depth.shape)  # the pixel's own depth counts as a ratio of 1
+    for r in ratios:
+        with np.errstate(invalid="ignore"):
+            agree = np.abs(r - 1.0) <= options.rel_tol  # False on NaN
+        count += agree
+        total += np.where(agree, r, 0.0)
+    out = np.where(count >= options.min_agreeing, depth, np.nan)
+    if options.average:
+        out = out * (total / (count + 1))
+    return out.astype(depth.dtype, copy=False)
+
+
+class CheckedDepths:
+    """Depth maps [T, h, w] (aligned, NaN = none) each checked against its neighbour frames'
+    (`consistent_depth`) when it is read: indexing gives frame t's [h, w] float32, so the
+    fusion that reads one frame at a time holds no second [T, h, w] copy (0.7 GB at 1,000
+    frames of 480x360). Frames without a registered camera or depth read as they are.
+    K [3, 3]; world_from_cam [T, 4, 4] (NaN: not registered)."""
+
+    def __init__(self, depths: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
+                 options: ConsistencyOptions | None = None) -> None:
+        self.depths, self.K, self.options = depths, K, options or ConsistencyOptions()
+        T = len(depths)
+        self.world_from_cam = world_from_cam
+        self.usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
+                       & np.array([np.isfinite(d).any() for d in depths]))
+        self.cam_from_world = np.full_like(world_from_cam, np.nan)
+        self.cam_from_world[self.usable] = np.linalg.inv(world_from_cam[self.usable])
+        self.rays = pixel_rays(K, (depths.shape[2], depths.shape[1]))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(T, h, w) of the depth maps."""
+        return tuple(self.depths.shape)
+
+    def __len__(self) -> int:
+        return len(self.depths)
+
+    def __getitem__(self, t: int) -> np.ndarray:
+        depth = np.asarray(self.depths[t], np.float32)
+        if not self.usable[t]:
+            return depth
+        T = len(self.depths)
+        near = [t + o for o in self.options.offsets if 0 <= t + o < T and self.usable[t + o]]
+        ratios = [neighbour_depth_ratios(depth, self.K, self.cam_from_world[n],
+                                         self.world_from_cam[t], self.depths[n], self.rays)
+                  for n in near]
+        return consistent_depth(depth, ratios, self.options)
+
+
+def filter_depths_multiview(depths: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
+                            options: ConsistencyOptions | None = None) -> np.ndarray:
+    """Every frame of depths [T, h, w] checked against its neighbours (see `CheckedDepths`):
+    a new [T, h, w] float32 array."""
+    checked = CheckedDepths(depths, K, world_from_cam, options)
+    return np.stack([checked[t] for t in range(len(checked))])
