@@ -391,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--voxel-frac", type=float, default=FusionOptions.voxel_frac)
     parser.add_argument("--trunc-voxels", type=float, default=FusionOptions.trunc_voxels)
     parser.add_argument("--edge-rel", type=float, default=FusionOptions.edge_rel)
+    parser.add_argument("--max-depth-frac", type=float, default=FusionOptions.max_depth_frac)
     parser.add_argument("--max-align-residual", type=float,
                         default=FusionOptions.max_align_residual)
     parser.add_argument("--mask-depth-rel", type=float, default=FusionOptions.mask_depth_rel)
@@ -441,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         options = FusionOptions(voxel_frac=args.voxel_frac, trunc_voxels=args.trunc_voxels,
                                 edge_rel=args.edge_rel, mask_depth_rel=args.mask_depth_rel,
+                                max_depth_frac=args.max_depth_frac,
                                 max_align_residual=args.max_align_residual,
                                 mask_radius_px=args.mask_radius,
                                 correction=CorrectionOptions(

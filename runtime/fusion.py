@@ -64,8 +64,9 @@ class FusionOptions:
     #   one scale and shift per frame only
     photometric: PhotometricOptions | None = PhotometricOptions()  # then refined by a local
     #   plane sweep against neighbour frames (runtime/photometric_depth.py); None: off
-    consistency: ConsistencyOptions | None = None  # the static part fused from depth
-    #   that neighbour frames' depth confirms (runtime/multiview_depth.py); None: off
+    consistency: ConsistencyOptions | None = ConsistencyOptions()  # the static part fused
+    #   from depth that two neighbour frames' depth confirms to 4 % (runtime/
+    #   multiview_depth.py; benchmarks/fusion.py); None: off
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
     #                         memory stays bounded on long clips (the grid grows with the
     #                         surface it has seen; the legacy volume of one 48-frame 320x240

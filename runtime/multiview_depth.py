@@ -27,7 +27,7 @@ class ConsistencyOptions:
     """Settings of the multi-view depth check."""
 
     offsets: tuple[int, ...] = (-16, -8, -4, -2, 2, 4, 8, 16)  # neighbour frames
-    rel_tol: float = 0.02  # a neighbour agrees when its depth is within this x the depth
+    rel_tol: float = 0.04  # a neighbour agrees when its depth is within this x the depth
     min_agreeing: int = 2  # neighbours that must agree for a pixel to be kept
     average: bool = True  # move a kept pixel's depth to the mean of it and its agreeing
     #                       neighbours'

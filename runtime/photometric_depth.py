@@ -42,7 +42,9 @@ MIN_CHECK_PIXELS = 50  # high-parallax matches a frame needs to measure its prio
 class PhotometricOptions:
     """Settings of the local plane sweep."""
 
-    offsets: tuple[int, ...] = (-12, -6, 6, 12)  # neighbour frames, relative to the frame
+    offsets: tuple[int, ...] = (-24, -12, 12, 24)  # neighbour frames, relative to the frame
+    #   (twice the parallax of -12, -6, 6, 12: on the generated clips the sweep's error is
+    #   the parallax's, 0.16 px of matching error a pixel)
     search_rel: float = 0.6  # coarse hypotheses span depth x exp(+-search_rel)
     num_hypotheses: int = 25  # coarse steps over that band (13: median error 4.2 % vs 3.7 %)
     num_fine: int = 5  # then this many around each pixel's best, one coarse step each way
