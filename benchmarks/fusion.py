@@ -54,7 +54,7 @@ import json  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from dataclasses import asdict  # noqa: E402
+from dataclasses import asdict, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
@@ -362,18 +362,25 @@ def render_saved(out_dir: Path, png: Path) -> None:
                   f"{len(aligned)} of {inputs.frames.shape[0]} frames", view_frame=mid)
 
 
-def consistency_option(text: str | None) -> ConsistencyOptions | None:
-    """--consistency: None (the default's), 'off', or 'REL_TOL,MIN_AGREEING[,avg]'."""
-    if text is None:
-        return FusionOptions.consistency
+def consistency_option(text: str | None, offsets: str | None = None
+                       ) -> ConsistencyOptions | None:
+    """--consistency: None (the default's), 'off', or 'REL_TOL,MIN_AGREEING[,avg][,median]'
+    (median: the tolerance a fraction of the median depth);
+    offsets: --consistency-offsets, a comma list (None: the default's)."""
     if text == "off":
         return None
-    parts = text.split(",")
     try:
-        return ConsistencyOptions(rel_tol=float(parts[0]), min_agreeing=int(parts[1]),
-                                  average=len(parts) > 2 and parts[2] == "avg")
+        base = FusionOptions.consistency or ConsistencyOptions()
+        if text is not None:
+            parts = text.split(",")
+            base = replace(base, rel_tol=float(parts[0]), min_agreeing=int(parts[1]),
+                           average="avg" in parts[2:],
+                           tol_of="median" if "median" in parts[2:] else "depth")
+        if offsets is not None:
+            base = replace(base, offsets=tuple(int(v) for v in offsets.split(",")))
+        return base
     except (ValueError, IndexError) as err:
-        raise BenchmarkError(f"--consistency {text!r}: {err}") from None
+        raise BenchmarkError(f"--consistency {text!r} / offsets {offsets!r}: {err}") from None
 
 
 # --- main --------------------------------------------------------------------------------
@@ -419,7 +426,11 @@ def main(argv: list[str] | None = None) -> int:
                              "error (0: off)")
     parser.add_argument("--consistency", default=None,
                         help="multi-view depth check before static fusion: "
-                             "'off' or REL_TOL,MIN_AGREEING[,avg] (default: FusionOptions')")
+                             "'off' or REL_TOL,MIN_AGREEING[,avg][,median] (median: of the "
+                             "median depth; default: FusionOptions')")
+    parser.add_argument("--consistency-offsets", default=None,
+                        help="neighbour frames of the depth check, comma list (default "
+                             f"{','.join(map(str, ConsistencyOptions.offsets))})")
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fusion.json"))
     parser.add_argument("--render-synth", type=Path, default=None,
@@ -456,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
                                         int(v) for v in args.offsets.split(","))}),
                                     prior_check_parallax=args.prior_check_parallax),
                                 static_method=args.static_method, min_views=args.min_views,
-                                consistency=consistency_option(args.consistency))
+                                consistency=consistency_option(args.consistency,
+                                                               args.consistency_offsets))
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")

@@ -31,12 +31,16 @@ class ConsistencyOptions:
     min_agreeing: int = 2  # neighbours that must agree for a pixel to be kept
     average: bool = True  # move a kept pixel's depth to the mean of it and its agreeing
     #                       neighbours'
+    tol_of: str = "depth"  # rel_tol of each pixel's own depth ("depth") or of the clip's
+    #                        median depth ("median": stricter beyond it, looser before it)
 
     def __post_init__(self) -> None:
         if not self.offsets or 0 in self.offsets:
             raise ValueError(f"offsets must be non-empty and non-zero, got {self.offsets}")
         if not self.rel_tol > 0:
             raise ValueError(f"rel_tol must be positive, got {self.rel_tol}")
+        if self.tol_of not in ("depth", "median"):
+            raise ValueError(f"tol_of must be 'depth' or 'median', got {self.tol_of!r}")
         if not 0 <= self.min_agreeing <= len(self.offsets):
             raise ValueError(f"min_agreeing must be in [0, {len(self.offsets)}], got "
                              f"{self.min_agreeing}")
@@ -72,7 +76,7 @@ def neighbour_depth_ratios(depth: np.ndarray, K: np.ndarray, cam_from_world_n: n
 
 
 def consistent_depth(depth: np.ndarray, ratios: list[np.ndarray],
-                     options: ConsistencyOptions) -> np.ndarray:
+                     options: ConsistencyOptions, median: float | None = None) -> np.ndarray:
     """One frame's depth [h, w] after the check: NaN where fewer than options.min_agreeing
     of the neighbour ratios (each [h, w], see `neighbour_depth_ratios`) lie within
     options.rel_tol of 1, elsewhere (options.average) scaled by the mean of 1 and the
@@ -80,11 +84,17 @@ def consistent_depth(depth: np.ndarray, ratios: list[np.ndarray],
     median over the neighbours cost more than the projections)."""
     if not ratios:
         return depth.copy() if options.min_agreeing == 0 else np.full_like(depth, np.nan)
+    tol = options.rel_tol
+    if options.tol_of == "median":
+        if median is None:
+            raise ValueError("tol_of='median' needs the median depth")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tol = options.rel_tol * median / depth
     count = np.zeros(depth.shape)
     total = np.ones(depth.shape)  # the pixel's own depth counts as a ratio of 1
     for r in ratios:
         with np.errstate(invalid="ignore"):
-            agree = np.abs(r - 1.0) <= options.rel_tol  # False on NaN
+            agree = np.abs(r - 1.0) <= tol  # False on NaN
         count += agree
         total += np.where(agree, r, 0.0)
     out = np.where(count >= options.min_agreeing, depth, np.nan)
@@ -98,10 +108,12 @@ class CheckedDepths:
     (`consistent_depth`) when it is read: indexing gives frame t's [h, w] float32, so the
     fusion that reads one frame at a time holds no second [T, h, w] copy (0.7 GB at 1,000
     frames of 480x360). Frames without a registered camera or depth read as they are.
-    K [3, 3]; world_from_cam [T, 4, 4] (NaN: not registered)."""
+    K [3, 3]; world_from_cam [T, 4, 4] (NaN: not registered); median: the clip's median
+    depth (`runtime.fusion.median_depth`), needed with options.tol_of = "median"."""
 
     def __init__(self, depths: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-                 options: ConsistencyOptions | None = None) -> None:
+                 options: ConsistencyOptions | None = None,
+                 median: float | None = None) -> None:
         self.depths, self.K, self.options = depths, K, options or ConsistencyOptions()
         T = len(depths)
         self.world_from_cam = world_from_cam
@@ -110,6 +122,9 @@ class CheckedDepths:
         self.cam_from_world = np.full_like(world_from_cam, np.nan)
         self.cam_from_world[self.usable] = np.linalg.inv(world_from_cam[self.usable])
         self.rays = pixel_rays(K, (depths.shape[2], depths.shape[1]))
+        self.median = median
+        if self.options.tol_of == "median" and not (median is not None and median > 0):
+            raise ValueError(f"tol_of='median' needs a positive median depth, got {median}")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -128,12 +143,13 @@ class CheckedDepths:
         ratios = [neighbour_depth_ratios(depth, self.K, self.cam_from_world[n],
                                          self.world_from_cam[t], self.depths[n], self.rays)
                   for n in near]
-        return consistent_depth(depth, ratios, self.options)
+        return consistent_depth(depth, ratios, self.options, self.median)
 
 
 def filter_depths_multiview(depths: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-                            options: ConsistencyOptions | None = None) -> np.ndarray:
+                            options: ConsistencyOptions | None = None,
+                            median: float | None = None) -> np.ndarray:
     """Every frame of depths [T, h, w] checked against its neighbours (see `CheckedDepths`):
     a new [T, h, w] float32 array."""
-    checked = CheckedDepths(depths, K, world_from_cam, options)
+    checked = CheckedDepths(depths, K, world_from_cam, options, median)
     return np.stack([checked[t] for t in range(len(checked))])

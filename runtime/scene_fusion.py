@@ -346,7 +346,7 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                                               progress=progress, in_place=True,
                                               workers=workers)
     checked = None if options.consistency is None else CheckedDepths(
-        aligned, inputs.K, world_from_cam, options.consistency)
+        aligned, inputs.K, world_from_cam, options.consistency, median_depth(aligned))
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
                        progress, static_depths=checked)
     return cloud, aligned, fit

@@ -62,6 +62,22 @@ def test_consistent_depth_keeps_agreed_pixels_at_the_median_ratio():
         min_agreeing=0)), depth)
 
 
+def test_a_tolerance_of_the_median_depth_is_looser_near_and_stricter_far():
+    depth = np.array([[1.0, 4.0]], np.float32)
+    ratios = [np.array([[1.06, 1.03]])] * 2
+    by_depth = consistent_depth(depth, ratios, ConsistencyOptions(rel_tol=0.04,
+                                                                  average=False))
+    np.testing.assert_array_equal(np.isfinite(by_depth), [[False, True]])
+    options = ConsistencyOptions(rel_tol=0.04, average=False, tol_of="median")
+    # 4 % of the median 2.0 is 8 % of the near pixel's depth and 2 % of the far one's
+    by_median = consistent_depth(depth, ratios, options, median=2.0)
+    np.testing.assert_array_equal(np.isfinite(by_median), [[True, False]])
+    with pytest.raises(ValueError, match="median"):
+        consistent_depth(depth, ratios, options)
+    with pytest.raises(ValueError, match="median"):
+        CheckedDepths(depth[None], K, np.eye(4)[None], options)
+
+
 def test_a_wrong_patch_in_one_frame_is_dropped_and_the_rest_kept():
     T = 9
     poses = _cameras(T)
@@ -90,7 +106,8 @@ def test_a_wrong_patch_in_one_frame_is_dropped_and_the_rest_kept():
 
 
 @pytest.mark.parametrize("kwargs", [dict(offsets=()), dict(offsets=(0, 1)),
-                                    dict(rel_tol=0.0), dict(min_agreeing=9)])
+                                    dict(rel_tol=0.0), dict(min_agreeing=9),
+                                    dict(tol_of="pixels")])
 def test_bad_options_are_refused(kwargs):
     with pytest.raises(ValueError):
         ConsistencyOptions(**kwargs)
