@@ -123,7 +123,8 @@ class CheckedDepths:
         self.cam_from_world[self.usable] = np.linalg.inv(world_from_cam[self.usable])
         self.rays = pixel_rays(K, (depths.shape[2], depths.shape[1]))
         self.median = median
-        if self.options.tol_of == "median" and not (median is not None and median > 0):
+        # NaN is accepted: a clip with no depth at all has none (nothing is then kept)
+        if self.options.tol_of == "median" and (median is None or median <= 0):
             raise ValueError(f"tol_of='median' needs a positive median depth, got {median}")
 
     @property

@@ -76,6 +76,10 @@ def test_a_tolerance_of_the_median_depth_is_looser_near_and_stricter_far():
         consistent_depth(depth, ratios, options)
     with pytest.raises(ValueError, match="median"):
         CheckedDepths(depth[None], K, np.eye(4)[None], options)
+    # a clip without any depth has no median; nothing to keep, nothing raised
+    empty = np.full((3, H, W), np.nan, np.float32)
+    assert np.isnan(filter_depths_multiview(empty, K, _cameras(3), options,
+                                            median=float("nan"))).all()
 
 
 def test_a_wrong_patch_in_one_frame_is_dropped_and_the_rest_kept():
