@@ -55,6 +55,13 @@ def test_refuse_rewrites_the_clouds(saved_run, capsys):
     one_view = read_ply(saved_run / "points.ply")
     assert main([str(saved_run), "-q", "--no-dynamic", "--min-views", "2"]) == 0
     assert len(one_view["positions"]) > len(read_ply(saved_run / "points.ply")["positions"])
+    # the multi-view depth check off keeps at least as many points; a stricter one fewer
+    assert main([str(saved_run), "-q", "--no-dynamic", "--consistency-tol", "0"]) == 0
+    unchecked = len(read_ply(saved_run / "points.ply")["positions"])
+    assert main([str(saved_run), "-q", "--no-dynamic", "--consistency-tol", "0.001",
+                 "--consistency-views", "3"]) == 0
+    strict = len(read_ply(saved_run / "points.ply")["positions"])
+    assert strict < unchecked
     # and the TSDF is still there
     assert main([str(saved_run), "-q", "--no-dynamic", "--static-method", "tsdf",
                  "--no-photometric"]) == 0
@@ -68,3 +75,5 @@ def test_clear_errors(tmp_path, capsys):
     assert "run datap-run with --save-depth" in err and "Traceback" not in err
     assert main([str(tmp_path), "--voxel-frac", "-1"]) == 2
     assert "voxel_frac" in capsys.readouterr().err
+    assert main([str(tmp_path), "--consistency-views", "99"]) == 2
+    assert "min_agreeing" in capsys.readouterr().err
