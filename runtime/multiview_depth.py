@@ -18,8 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .photometric_depth import neighbour_frames, pixel_rays, posed_depth_frames
+
 __all__ = ["ConsistencyOptions", "CheckedDepths", "neighbour_depth_ratios",
-           "consistent_depth", "filter_depths_multiview", "pixel_rays"]
+           "consistent_depth", "filter_depths_multiview"]
 
 
 @dataclass(frozen=True)
@@ -44,13 +46,6 @@ class ConsistencyOptions:
         if not 0 <= self.min_agreeing <= len(self.offsets):
             raise ValueError(f"min_agreeing must be in [0, {len(self.offsets)}], got "
                              f"{self.min_agreeing}")
-
-
-def pixel_rays(K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Camera rays K^-1 (x, y, 1) of every pixel of an image of size (w, h): [3, h w]."""
-    w, h = size
-    ys, xs = np.mgrid[0:h, 0:w]
-    return np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))
 
 
 def neighbour_depth_ratios(depth: np.ndarray, K: np.ndarray, cam_from_world_n: np.ndarray,
@@ -115,12 +110,8 @@ class CheckedDepths:
                  options: ConsistencyOptions | None = None,
                  median: float | None = None) -> None:
         self.depths, self.K, self.options = depths, K, options or ConsistencyOptions()
-        T = len(depths)
         self.world_from_cam = world_from_cam
-        self.usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
-                       & np.array([np.isfinite(d).any() for d in depths]))
-        self.cam_from_world = np.full_like(world_from_cam, np.nan)
-        self.cam_from_world[self.usable] = np.linalg.inv(world_from_cam[self.usable])
+        self.usable, self.cam_from_world = posed_depth_frames(depths, world_from_cam)
         self.rays = pixel_rays(K, (depths.shape[2], depths.shape[1]))
         self.median = median
         # NaN is accepted: a clip with no depth at all has none (nothing is then kept)
@@ -139,8 +130,7 @@ class CheckedDepths:
         depth = np.asarray(self.depths[t], np.float32)
         if not self.usable[t]:
             return depth
-        T = len(self.depths)
-        near = [t + o for o in self.options.offsets if 0 <= t + o < T and self.usable[t + o]]
+        near = neighbour_frames(t, self.usable, self.options.offsets)
         ratios = [neighbour_depth_ratios(depth, self.K, self.cam_from_world[n],
                                          self.world_from_cam[t], self.depths[n], self.rays)
                   for n in near]

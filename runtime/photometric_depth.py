@@ -33,7 +33,7 @@ from .depth_correction import sample_nearest
 MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
 
 __all__ = ["PhotometricOptions", "refine_depth_photometric", "neighbour_frames",
-           "plane_sweep_frame", "measured_prior_sigma"]
+           "plane_sweep_frame", "measured_prior_sigma", "posed_depth_frames", "pixel_rays"]
 
 MIN_CHECK_PIXELS = 50  # high-parallax matches a frame needs to measure its prior's error
 
@@ -81,6 +81,26 @@ def neighbour_frames(t: int, usable: np.ndarray, offsets: tuple[int, ...]) -> li
     """Frames t + offset that exist and are usable (usable [T] bool)."""
     T = len(usable)
     return [t + o for o in offsets if 0 <= t + o < T and usable[t + o]]
+
+
+def posed_depth_frames(depths: np.ndarray, world_from_cam: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Frames with a registered camera and some depth (depths [T, h, w], NaN: none;
+    world_from_cam [T, 4, 4], NaN: not registered): usable [T] bool and cam_from_world
+    [T, 4, 4] (NaN rows where not usable)."""
+    T = len(depths)
+    usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
+              & np.array([np.isfinite(d).any() for d in depths]))
+    cam_from_world = np.full_like(world_from_cam, np.nan)
+    cam_from_world[usable] = np.linalg.inv(world_from_cam[usable])
+    return usable, cam_from_world
+
+
+def pixel_rays(K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Camera rays K^-1 (x, y, 1) of every pixel of an image of size (w, h): [3, h w]."""
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w]
+    return np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))
 
 
 def _box_mean(image: np.ndarray, window: int) -> np.ndarray:
@@ -234,8 +254,7 @@ def _cost_function(gray: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
     views (grey, K R_rel rays [3, hw], K t_rel [3, 1]) and the frame's grey variance
     [h, w] over the window."""
     h, w = gray.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.linalg.solve(K, np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]))  # [3, hw]
+    rays = pixel_rays(K, (w, h))  # [3, hw]
     world_from_cam = np.linalg.inv(cam_from_world)
     views = []
     for n_gray, n_cam_from_world in neighbours:
@@ -342,12 +361,9 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
     if frames.shape[:3] != depths.shape or dynamic_masks.shape != depths.shape:
         raise ValueError(f"frames {frames.shape}, depths {depths.shape} and masks "
                          f"{dynamic_masks.shape} must agree in [T, h, w]")
-    usable = (np.all(np.isfinite(world_from_cam.reshape(T, -1)), axis=1)
-              & np.array([np.isfinite(d).any() for d in depths]))
     if in_place and depths.dtype != np.float32:
         raise ValueError(f"in_place needs float32 depths, got {depths.dtype}")
-    cam_from_world = np.full_like(world_from_cam, np.nan)
-    cam_from_world[usable] = np.linalg.inv(world_from_cam[usable])
+    usable, cam_from_world = posed_depth_frames(depths, world_from_cam)
     out = depths if in_place else np.array(depths, np.float32, copy=True)
     reach = max(abs(o) for o in options.offsets)
     gray = _GreyWindow(frames, reach)

@@ -345,8 +345,10 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                                               points=points, prior_sigma=prior_sigma,
                                               progress=progress, in_place=True,
                                               workers=workers)
-    checked = None if options.consistency is None else CheckedDepths(
-        aligned, inputs.K, world_from_cam, options.consistency, median_depth(aligned))
+    checked = None
+    if options.consistency is not None:  # the median only where the tolerance needs it
+        median = median_depth(aligned) if options.consistency.tol_of == "median" else None
+        checked = CheckedDepths(aligned, inputs.K, world_from_cam, options.consistency, median)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
                        progress, static_depths=checked)
     return cloud, aligned, fit
