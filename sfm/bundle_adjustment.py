@@ -51,7 +51,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 
 from sfm.geometry import posed_frames, skew, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
-from sfm.schur import ColumnSplit, SchurPreconditioner, point_blocks
+from sfm.schur import ColumnSplit, ObservationBlocks, SchurPreconditioner, point_blocks
 
 __all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
            "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
@@ -61,6 +61,11 @@ logger = logging.getLogger(__name__)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 PRECONDITIONERS = ("auto", "schur", "block_jacobi")
+#: the Schur build from observation blocks holds H_pp^-1 H_pc dense ([3P, nc]) and forms
+#: its point term as one dense product: up to these sizes (100 frames; 32 MB), beyond them
+#: the banded sparse build wastes less
+DENSE_SCHUR_MAX_COLUMNS = 610
+DENSE_SCHUR_MAX_ENTRIES = 4_000_000
 
 
 @dataclass
@@ -273,6 +278,7 @@ class BAProblem:
         self.n_params = self.off_c + (2 if refine_principal_point else 0)
         self.sqrt_w = np.sqrt(obs.weight)
         self._split: ColumnSplit | None = None
+        self._dense_ok: bool | None = None
         # scale gauge: one translation coordinate of one free frame held by a stiff prior
         self.anchor_col, self.anchor_value, self.anchor_weight = -1, 0.0, 0.0
         if scale_anchor is not None and self.n_trans and self.frame_col[scale_anchor[0]] >= 0:
@@ -319,8 +325,50 @@ class BAProblem:
 
     def schur(self, J: csr_matrix, point_floor: float) -> SchurPreconditioner:
         """The Schur change of variables at a Jacobian of this problem."""
+        if self._dense_schur():
+            return SchurPreconditioner.from_observation_blocks(
+                self.observation_blocks(J), self.camera_columns(), self.point_columns(),
+                point_floor=point_floor)
         return SchurPreconditioner(J, self.camera_columns(), self.point_columns(),
                                    point_floor=point_floor, blocks=self.column_blocks(J))
+
+    def _dense_schur(self) -> bool:
+        """Whether the Schur build from observation blocks applies: H_pc small enough to
+        hold dense, and one observation per (track, frame)."""
+        if self._dense_ok is None:
+            F, P = self.free_frames.size, self.tracks.size
+            nc = F * (6 if self.n_trans else 3) + (self.n_params - self.off_f)
+            fc = self.frame_col[self.obs.frame]
+            key = self.track_col[self.obs.track][fc >= 0] * max(F, 1) + fc[fc >= 0]
+            self._dense_ok = bool(nc <= DENSE_SCHUR_MAX_COLUMNS
+                                  and 3 * P * nc <= DENSE_SCHUR_MAX_ENTRIES
+                                  and np.unique(key).size == key.size)
+        return self._dense_ok
+
+    def observation_blocks(self, J: csr_matrix) -> ObservationBlocks:
+        """J (a Jacobian of this problem) as per-observation blocks, camera columns in
+        `camera_columns` order (a held frame's camera block holds values to be ignored)."""
+        c = 6 if self.n_trans else 3
+        if self._blocks is not None and self._blocks[0] is J:
+            blocks = self._blocks[1]
+        else:  # a Jacobian this problem did not just compute: read its entries back
+            blocks = np.zeros(self._row_mask.shape)
+            blocks[self._row_mask] = J.data[:int(self._row_mask.sum())]
+        F = self.free_frames.size
+        k = self.n_params - self.off_f
+        prior_diag = np.zeros(c * F + k)
+        pos = int(self._row_mask.sum())
+        if self.has_pp_prior:
+            prior_diag[c * F + self.off_c - self.off_f + np.arange(2)] = J.data[pos:pos + 2] ** 2
+            pos += 2
+        if self.anchor_col >= 0:
+            frame, axis = divmod(self.anchor_col - self.off_t, 3)
+            prior_diag[c * frame + 3 + axis] = J.data[pos] ** 2
+        o = self.obs
+        return ObservationBlocks(cam=blocks[:, :, :c], frame=self.frame_col[o.frame],
+                                 intr=blocks[:, :, c + 3:], pt=blocks[:, :, c:c + 3],
+                                 point=self.track_col[o.track], num_frames=F,
+                                 num_points=self.tracks.size, prior_diag=prior_diag)
 
     def principal_point(self, x: np.ndarray) -> tuple[float, float]:
         """(cx, cy) at x, pixels."""
@@ -386,10 +434,24 @@ class BAProblem:
         nnz = rows.size
         pattern = coo_matrix((np.arange(1, nnz + 1, dtype=np.float64), (rows, cols)),
                              shape=(2 * M + self.n_prior, self.n_params)).tocsr()
-        self._perm = pattern.data.astype(np.int64) - 1
         self._indices = pattern.indices.copy()
         self._indptr = pattern.indptr.copy()
         self._free = free
+        # `jacobian` fills [M, 2, c + 3 + k] blocks, camera columns first, then the point's,
+        # then the intrinsics: ascending columns within each row, so the blocks' entries
+        # that the pattern keeps (not a held frame's camera columns) are in CSR order
+        c = 6 if self.n_trans else 3
+        self._row_mask = np.ones((M, 2, c + 3 + self.n_params - self.off_f), bool)
+        self._row_mask[~free, :, :c] = False
+        cols = np.empty(self._row_mask.shape, np.int64)
+        cols[:, :, :3] = (3 * fc[:, None, None] + np.arange(3))
+        if self.n_trans:
+            cols[:, :, 3:6] = self.off_t + 3 * fc[:, None, None] + np.arange(3)
+        cols[:, :, c:c + 3] = self.off_X + 3 * pc[:, None, None] + np.arange(3)
+        cols[:, :, c + 3:] = np.arange(self.off_f, self.n_params)
+        if not np.array_equal(cols[self._row_mask], self._indices[:self._row_mask.sum()]):
+            raise AssertionError("BA Jacobian pattern is not in per-observation block order")
+        self._blocks: tuple[csr_matrix, np.ndarray] | None = None
 
     # --- model ------------------------------------------------------------------------
     def _camera_points(self, x: np.ndarray, t0: np.ndarray):
@@ -436,60 +498,62 @@ class BAProblem:
         o = self.obs
         M = len(o)
         fy = fx * self.aspect
-        z = xc[:, 2]
-        iz = 1.0 / z
+        iz = 1.0 / xc[:, 2]
         mx, my = xc[:, 0] * iz, xc[:, 1] * iz
         r2 = mx * mx + my * my
         d = 1.0 + k1 * r2
-        # D_pi: d(u, v) / d(mx, my)
-        Dpi = np.empty((M, 2, 2))
-        Dpi[:, 0, 0] = fx * (d + 2 * k1 * mx * mx)
-        Dpi[:, 0, 1] = fx * 2 * k1 * mx * my
-        Dpi[:, 1, 0] = fy * 2 * k1 * mx * my
-        Dpi[:, 1, 1] = fy * (d + 2 * k1 * my * my)
-        Dm = np.zeros((M, 2, 3))
-        Dm[:, 0, 0] = iz
-        Dm[:, 0, 2] = -mx * iz
-        Dm[:, 1, 1] = iz
-        Dm[:, 1, 2] = -my * iz
-        # robust loss: G = phi I + kappa e e^T applied to every 2-row block
+        # robust loss: G = phi I + kappa e e^T on every 2-row block, times the observation
+        # weight; written out per entry (numpy's batched 2x2 products are several times
+        # slower than these vector operations)
         cx, cy = self.principal_point(x)
-        xy_err = np.stack([fx * d * mx + cx - o.xy[:, 0],
-                           fy * d * my + cy - o.xy[:, 1]], axis=1)
-        e = xy_err * self.sqrt_w[:, None]
-        phi, kappa, _ = self._robust(e)
-        G = kappa[:, None, None] * (e[:, :, None] * e[:, None, :])
-        G[:, 0, 0] += phi
-        G[:, 1, 1] += phi
-        Gw = G * self.sqrt_w[:, None, None]  # [M, 2, 2], includes the observation weight
-        J_xc = Gw @ (Dpi @ Dm)  # [M, 2, 3]
-        J_X = J_xc @ R[o.frame]
-        free = self._free
-        fc = self.frame_col[o.frame[free]]
-        d_rot = x[:self.n_rot].reshape(-1, 3)
-        Jl = so3_left_jacobian(d_rot)[fc]  # [Mf, 3, 3]
-        J_d = -(J_xc[free] @ skew(RX[free])) @ Jl
-        J_t = J_xc[free]
-        per_axis = []
-        for axis in range(2):
-            parts = [J_d[:, axis, k] for k in range(3)]
-            if self.n_trans:
-                parts += [J_t[:, axis, k] for k in range(3)]
-            parts += [J_X[:, axis, k] for k in range(3)]
+        sw = self.sqrt_w
+        e0 = (fx * d * mx + cx - o.xy[:, 0]) * sw
+        e1 = (fy * d * my + cy - o.xy[:, 1]) * sw
+        phi, kappa, _ = self._robust(np.stack([e0, e1], axis=1))
+        g00, g01, g11 = (phi + kappa * e0 * e0) * sw, kappa * e0 * e1 * sw, (
+            phi + kappa * e1 * e1) * sw
+        # H = G D_pi, D_pi = d(u, v) / d(mx, my)
+        p00, p01 = fx * (d + 2 * k1 * mx * mx), fx * 2 * k1 * mx * my
+        p10, p11 = fy * 2 * k1 * mx * my, fy * (d + 2 * k1 * my * my)
+        h = ((g00 * p00 + g01 * p10, g00 * p01 + g01 * p11),
+             (g01 * p00 + g11 * p10, g01 * p01 + g11 * p11))
+        c = 6 if self.n_trans else 3
+        k = self.n_params - self.off_f
+        blocks = np.empty((M, 2, c + 3 + k))  # per observation row: camera, point, intrinsics
+        J_xc = blocks[:, :, c - 3:c]  # d/d(camera point), in the translation slots if any
+        for r in range(2):
+            J_xc[:, r, 0] = h[r][0] * iz
+            J_xc[:, r, 1] = h[r][1] * iz
+            J_xc[:, r, 2] = -(h[r][0] * mx + h[r][1] * my) * iz
+        blocks[:, :, c:c + 3] = J_xc @ R[o.frame]
+        # rotation: d(R X)/d(d) = -skew(R X) J_l(d), and a @ skew(v) = a x v; held frames get
+        # values the pattern drops
+        Jl = so3_left_jacobian(x[:self.n_rot].reshape(-1, 3))[np.maximum(
+            self.frame_col[o.frame], 0)]
+        blocks[:, :, :3] = -np.cross(J_xc, RX[:, None, :]) @ Jl
+        col = c + 3
+        for r, (gu, gv) in enumerate(((g00, g01), (g01, g11))):
+            q = col
             if self.refine_focal:
-                parts.append(Gw[:, axis, 0] * d * mx + Gw[:, axis, 1] * self.aspect * d * my)
+                blocks[:, r, q] = gu * d * mx + gv * self.aspect * d * my
+                q += 1
             if self.refine_k1:
-                parts.append(Gw[:, axis, 0] * fx * r2 * mx + Gw[:, axis, 1] * fy * r2 * my)
+                blocks[:, r, q] = gu * fx * r2 * mx + gv * fy * r2 * my
+                q += 1
             if self.refine_pp:
-                parts += [Gw[:, axis, 0], Gw[:, axis, 1]]
-            per_axis += parts
+                blocks[:, r, q], blocks[:, r, q + 1] = gu, gv
+        data = blocks[self._row_mask]  # row by row, columns ascending: CSR order
+        priors = []
         if self.has_pp_prior:
-            per_axis.append(np.array(self.pp_weight, dtype=np.float64))
+            priors.append(np.array(self.pp_weight, dtype=np.float64))
         if self.anchor_col >= 0:
-            per_axis.append(np.array([self.anchor_weight]))
-        data = np.concatenate(per_axis)
-        return csr_matrix((data[self._perm], self._indices, self._indptr),
-                          shape=(2 * M + self.n_prior, self.n_params))
+            priors.append(np.array([self.anchor_weight]))
+        if priors:
+            data = np.concatenate([data] + priors)
+        J = csr_matrix((data, self._indices, self._indptr),
+                       shape=(2 * M + self.n_prior, self.n_params))
+        self._blocks = (J, blocks)
+        return J
 
 
 def block_jacobi(J: csr_matrix, prob: BAProblem) -> csr_matrix:

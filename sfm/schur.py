@@ -26,12 +26,15 @@ columns), with BLAS.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.linalg
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import LinearOperator
 
-__all__ = ["SchurPreconditioner", "ColumnSplit", "point_blocks", "block_inverse_sqrt"]
+__all__ = ["SchurPreconditioner", "ColumnSplit", "ObservationBlocks", "point_blocks",
+           "block_inverse_sqrt", "reduced_camera_system"]
 
 
 def point_blocks(J_p: csr_matrix, num_points: int, J_pT: csr_matrix | None = None
@@ -110,24 +113,26 @@ class SchurPreconditioner:
         S = (J_c.T.tocsr() @ J_c).toarray()
         if P:
             _gram_chunked((self.Q @ B).tocsr(), chunk_entries, out=S, sign=-1.0)
-        S += S.T
-        S *= 0.5
-        d = np.maximum(np.diag(S), 0.0)
-        scale = max(float(d.max(initial=0.0)), 1e-300)
-        mu, added = damping, np.zeros_like(d)
-        diagonal = S.reshape(-1)[::nc + 1]  # a view: S's diagonal, writable
-        for _ in range(8):
-            extra = mu * d + 1e-12 * mu * scale
-            diagonal += extra - added
-            added = extra
-            try:
-                self.L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
-                break
-            except np.linalg.LinAlgError:
-                mu *= 100.0
-        else:
-            raise np.linalg.LinAlgError("reduced camera system is not positive definite")
+        self.L = _factor_reduced_system(S, damping)
         self.nc, self.num_points = nc, P
+
+    @classmethod
+    def from_observation_blocks(cls, blocks: ObservationBlocks, camera_cols: np.ndarray,
+                                point_cols: np.ndarray, damping: float = 1e-9,
+                                point_floor: float = 1e-10) -> SchurPreconditioner:
+        """The same change of variables built from BA's per-observation Jacobian blocks
+        (`reduced_camera_system`), for problems small enough to hold H_pp^-1 H_pc dense."""
+        self = cls.__new__(cls)
+        self.cam_cols = np.asarray(camera_cols, np.int64)
+        self.pt_cols = np.asarray(point_cols, np.int64)
+        self.n = self.cam_cols.size + self.pt_cols.size
+        self.Q_blocks, G, S = reduced_camera_system(blocks, point_floor)
+        self.Q = _block_diag(self.Q_blocks)
+        self.G = G.reshape(-1, S.shape[0])  # dense [3P, nc]
+        self.G_T = self.G.T
+        self.L = _factor_reduced_system(S, damping)
+        self.nc, self.num_points = S.shape[0], blocks.num_points
+        return self
 
     def to_x(self, y: np.ndarray) -> np.ndarray:
         """[n] parameter step P y, in J's column layout."""
@@ -186,6 +191,118 @@ class ColumnSplit:
             raise ValueError("ColumnSplit: J's sparsity pattern changed")
         return tuple(csr_matrix((J.data[perm], idx, ptr), shape=shape)
                      for perm, idx, ptr, shape in self._parts)
+
+
+@dataclass
+class ObservationBlocks:
+    """BA's Jacobian as per-observation blocks (two rows per observation).
+
+    - cam: [M, 2, c] derivatives by the observing frame's c parameters (zero where the
+      frame is held); frame: [M] that frame's index among the F free frames (-1: held).
+    - intr: [M, 2, k] derivatives by the k shared intrinsics.
+    - pt: [M, 2, 3] derivatives by the observed point; point: [M] its index (< num_points).
+    - prior_diag: [c F + k] squared weights of rows with one non-zero in a camera column
+      (priors), added to S's diagonal.
+    Each (point, frame) pair occurs at most once (one observation per track and frame).
+    """
+
+    cam: np.ndarray
+    frame: np.ndarray
+    intr: np.ndarray
+    pt: np.ndarray
+    point: np.ndarray
+    num_frames: int
+    num_points: int
+    prior_diag: np.ndarray
+
+
+def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Q = H_pp^(-1/2) [P, 3, 3], G = H_pp^-1 H_pc [P, 3, nc] and the reduced camera system
+    S = H_cc - H_cp H_pp^-1 H_pc [nc, nc] (not symmetrised), from per-observation blocks.
+
+    The generic build multiplies assembled sparse matrices; here every product is over one
+    observation's 2 rows, H_pc is held dense ([P, 3, nc]: 4 MB at 600 points x 48 frames)
+    and the point term of S is one dense product, which is what BLAS is fast at.
+    """
+    M, _, c = b.cam.shape
+    k = b.intr.shape[2]
+    F, P = b.num_frames, b.num_points
+    nc = c * F + k
+    free = b.frame >= 0
+    Hpp = _sum_by(b.point, _row_products(b.pt, b.pt), P)  # [P, 3, 3]
+    Q, Hpp_inv = block_inverse_sqrt(Hpp, point_floor)
+    # H_pc dense, with c spare columns at the end that take the held frame's products
+    # (scattering every observation is cheaper than selecting the free ones first)
+    B = np.zeros((P, 3, nc + c))
+    cols = np.where(free, c * b.frame, nc)[:, None] + np.arange(c)  # [M, c]
+    B[b.point[:, None, None], np.arange(3)[None, :, None], cols[:, None, :]] = (
+        _row_products(b.pt, b.cam))
+    if k:
+        B[:, :, c * F:nc] = _sum_by(b.point, _row_products(b.pt, b.intr), P)
+    B = B[:, :, :nc]
+    W = Q @ B  # [P, 3, nc]; S's point term is W^T W
+    S = np.zeros((nc, nc))
+    gram = _gram_by_frame(np.concatenate([b.cam, b.intr], axis=2), b.frame, F)
+    blocks = np.arange(F)[:, None] * c + np.arange(c)  # [F, c] columns of each frame
+    S[blocks[:, :, None], blocks[:, None, :]] = gram[1:, :c, :c]
+    if k:
+        S[blocks.reshape(-1), c * F:] = gram[1:, :c, c:].reshape(F * c, k)
+        S[c * F:, blocks.reshape(-1)] = gram[1:, :c, c:].reshape(F * c, k).T
+        S[c * F:, c * F:] = gram[:, c:, c:].sum(axis=0)
+    S.reshape(-1)[::nc + 1] += b.prior_diag
+    W2 = W.reshape(3 * P, nc)
+    S -= W2.T @ W2
+    return Q, Hpp_inv @ B, S
+
+
+def _row_products(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[M, i, j] a_m^T b_m of two-row blocks a [M, 2, i], b [M, 2, j] (broadcast products:
+    numpy's batched matmul and einsum are several times slower on blocks this small)."""
+    return a[:, 0, :, None] * b[:, 0, None, :] + a[:, 1, :, None] * b[:, 1, None, :]
+
+
+def _gram_by_frame(A: np.ndarray, frame: np.ndarray, F: int) -> np.ndarray:
+    """[F + 1, n, n] A_f^T A_f of the observations' rows A [M, 2, n] grouped by frame [M]
+    (index 0: frame -1, the held one), one BLAS product per frame."""
+    order = np.argsort(frame, kind="stable")
+    rows = A[order].reshape(-1, A.shape[2])
+    cuts = 2 * np.searchsorted(frame[order], np.arange(-1, F + 1))
+    out = np.empty((F + 1, A.shape[2], A.shape[2]))
+    for f in range(F + 1):
+        block = rows[cuts[f]:cuts[f + 1]]
+        out[f] = block.T @ block
+    return out
+
+
+def _sum_by(group: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """[n, ...] sums of values [M, ...] over equal group [M] (one bincount, not np.add.at)."""
+    flat = values.reshape(len(group), -1)
+    width = flat.shape[1]
+    index = (group[:, None] * width + np.arange(width)).ravel()
+    return np.bincount(index, weights=flat.ravel(), minlength=n * width).reshape(
+        (n,) + values.shape[1:])
+
+
+def _factor_reduced_system(S: np.ndarray, damping: float) -> np.ndarray:
+    """Lower Cholesky factor of S (symmetrised and damped in place: S is overwritten),
+    the damping raised 100x until the factorisation succeeds (the scale gauge is free)."""
+    nc = S.shape[0]
+    S += S.T
+    S *= 0.5
+    d = np.maximum(np.diag(S), 0.0)
+    scale = max(float(d.max(initial=0.0)), 1e-300)
+    mu, added = damping, np.zeros_like(d)
+    diagonal = S.reshape(-1)[::nc + 1]  # a view: S's diagonal, writable
+    for _ in range(8):
+        extra = mu * d + 1e-12 * mu * scale
+        diagonal += extra - added
+        added = extra
+        try:
+            return scipy.linalg.cholesky(S, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            mu *= 100.0
+    raise np.linalg.LinAlgError("reduced camera system is not positive definite")
 
 
 def _block_diag(blocks: np.ndarray) -> csr_matrix:

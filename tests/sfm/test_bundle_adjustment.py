@@ -32,10 +32,12 @@ def test_analytic_jacobian_matches_finite_differences(loss, fix_translations):
     clip, R, t, X, ts = _scene()
     obs = ts.observations()
     cam = Camera(clip.width, clip.height, 510.0, 520.0, 319.5, 239.5, k1=0.03)
+    anchor = None if fix_translations else scale_anchor(R, t, np.arange(8), 0)
     prob = BAProblem(R, obs, np.arange(8), 0, np.arange(40), cam, True, True,
                      fix_translations, loss, 0.8, refine_principal_point=True,
-                     principal_point_prior=0.02)
+                     principal_point_prior=0.02, scale_anchor=anchor)
     assert prob.principal_point(prob.pack(t, X, cam)) == (319.5, 239.5)
+    assert (prob.anchor_col >= 0) == (anchor is not None)
     rng = np.random.default_rng(1)
     x = prob.pack(t, X, cam)
     x[:prob.n_rot] += rng.normal(0, 0.05, prob.n_rot)  # away from the linearisation point
@@ -43,7 +45,7 @@ def test_analytic_jacobian_matches_finite_differences(loss, fix_translations):
     J = prob.jacobian(x, t).toarray()
     J_fd = approx_derivative(lambda v: prob.residuals(v, t), x, method="3-point")
     assert np.abs(J - J_fd).max() < 1e-5 * np.abs(J).max()
-    assert J.shape == (2 * len(obs) + 2, prob.n_params)
+    assert J.shape == (2 * len(obs) + 2 + (anchor is not None), prob.n_params)
 
 
 @pytest.mark.parametrize("loss", LOSSES)

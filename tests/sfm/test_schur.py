@@ -53,6 +53,36 @@ def test_change_of_variables_orthonormalises_the_jacobian(refine_pp, fix_transla
     assert np.allclose(op.matmat(np.c_[v, 2 * v]), JP @ np.c_[v, 2 * v])
 
 
+@pytest.mark.parametrize("refine_pp,fix_translations,refine_k1,anchor",
+                         [(False, False, False, True), (True, False, True, True),
+                          (False, True, False, False), (True, True, True, False)])
+def test_schur_from_observation_blocks_matches_the_sparse_build(refine_pp, fix_translations,
+                                                                 refine_k1, anchor):
+    base, x, t = _problem(refine_pp=refine_pp, fix_translations=fix_translations)
+    prob = BAProblem(base.R0, base.obs, np.arange(8), 0, base.tracks, base.camera, True,
+                     refine_k1, fix_translations, "huber", 1.0,
+                     refine_principal_point=refine_pp,
+                     principal_point_prior=0.02 if refine_pp else 0.0,
+                     scale_anchor=(3, 1, float(t[3, 1]), 0.7) if anchor else None)
+    points = np.full((50, 3), np.nan)
+    points[base.tracks] = base.unpack(x, t)[2]
+    x = prob.pack(t, points, base.camera)
+    if refine_k1:
+        x[prob.off_k] = 0.05
+    J = prob.jacobian(x, t)
+    assert prob._dense_schur() and (prob.anchor_col >= 0) == anchor
+    sparse = SchurPreconditioner(J, prob.camera_columns(), prob.point_columns(),
+                                 point_floor=1e-10)
+    dense = prob.schur(J, 1e-10)
+    assert isinstance(dense.G, np.ndarray)  # the observation-block build was taken
+    assert np.allclose(dense.L, sparse.L, rtol=1e-9, atol=1e-9 * np.abs(sparse.L).max())
+    assert np.allclose(dense.G, sparse.G.toarray(), atol=1e-9 * np.abs(dense.G).max())
+    rng = np.random.default_rng(6)
+    y, g = rng.normal(size=prob.n_params), rng.normal(size=prob.n_params)
+    assert np.allclose(dense.to_x(y), sparse.to_x(y), rtol=1e-7, atol=1e-9)
+    assert np.allclose(dense.from_x_dual(g), sparse.from_x_dual(g), rtol=1e-7, atol=1e-9)
+
+
 def test_columns_must_partition():
     prob, x, t = _problem()
     J = prob.jacobian(x, t)
