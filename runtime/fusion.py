@@ -7,6 +7,8 @@ OpenCV camera axes, `world_from_cam` [T, 4, 4] camera-to-world, depth = z-depth.
 
 from __future__ import annotations
 
+import sys
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,9 +134,25 @@ def align_depth_scale_shift(depth: np.ndarray, target_z: np.ndarray,
 
 
 def _open3d():
-    """The open3d module, imported on first use: `import open3d` takes 2-2.5 s here (most
-    of it open3d.ml pulling in scikit-learn), which runs that never fuse (library use with
-    fuse=False, bad input, static cameras) should not pay."""
+    """The open3d module, imported on first use: `import open3d` takes 2-2.5 s here, which
+    runs that never fuse (library use with fuse=False, bad input, static cameras) should
+    not pay.
+
+    Half of that is `open3d.ml` (Open3D-ML's dataset classes, which pull in scikit-learn),
+    which `open3d/__init__.py` imports unconditionally and fusion never uses: a placeholder
+    stands in for it during the import and is removed after, so that an application
+    embedding the runtime can still `import open3d.ml` itself (it then loads for real)."""
+    if "open3d" not in sys.modules and "open3d.ml" not in sys.modules:
+        placeholder = types.ModuleType("open3d.ml")
+        sys.modules["open3d.ml"] = placeholder
+        try:
+            import open3d
+        finally:
+            if sys.modules.get("open3d.ml") is placeholder:
+                del sys.modules["open3d.ml"]
+            parent = sys.modules.get("open3d")
+            if parent is not None and getattr(parent, "ml", None) is placeholder:
+                delattr(parent, "ml")
     import open3d
     import open3d.core  # noqa: F401  (o3d.core below)
 

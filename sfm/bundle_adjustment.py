@@ -49,7 +49,7 @@ import scipy.linalg
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csr_matrix
 
-from sfm.geometry import posed_frames, skew, so3_exp, so3_left_jacobian
+from sfm.geometry import posed_frames, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
 from sfm.schur import ColumnSplit, ObservationBlocks, SchurPreconditioner, point_blocks
 

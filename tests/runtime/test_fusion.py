@@ -1,3 +1,7 @@
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -187,3 +191,17 @@ def test_voxel_sums_group_rows_by_key_packed_or_not():
     assert far_unique[-1].tolist() == [1 << 30, 0, 0]
     np.testing.assert_allclose(far_sums[-1], values[0])
     np.testing.assert_allclose(far_sums.sum(axis=0), values.sum(axis=0))
+
+
+def test_open3d_imported_without_open3d_ml_which_still_loads_on_request():
+    # a fresh interpreter: this process may have imported open3d already
+    code = ("import sys\n"
+            "from runtime.fusion import _open3d\n"
+            "o3d = _open3d()\n"
+            "assert 'open3d.ml' not in sys.modules and not hasattr(o3d, 'ml')\n"
+            "assert o3d.t.geometry.PointCloud is not None\n"
+            "import open3d.ml\n"
+            "assert hasattr(open3d.ml, 'datasets')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[2], timeout=120)
+    assert done.returncode == 0, done.stderr
