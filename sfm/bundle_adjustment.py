@@ -61,11 +61,13 @@ logger = logging.getLogger(__name__)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 PRECONDITIONERS = ("auto", "schur", "block_jacobi")
-#: the Schur build from observation blocks holds H_pp^-1 H_pc dense ([3P, nc]) and forms
-#: its point term as one dense product: up to these sizes (100 frames; 32 MB), beyond them
-#: the banded sparse build wastes less
-DENSE_SCHUR_MAX_COLUMNS = 610
+#: the Schur build from observation blocks holds H_pp^-1 H_pc dense ([3P, nc]: at most
+#: this many entries, 32 MB) and forms its point term as one dense product (3P nc^2
+#: multiply-adds: at most this many, ~25 ms here); beyond them, where tracks span a small
+#: part of the clip, the banded sparse build does less work (one core, a 48-frame clip's
+#: main BA, 592 points: 50 ms against 90 ms a build)
 DENSE_SCHUR_MAX_ENTRIES = 4_000_000
+DENSE_SCHUR_MAX_FLOPS = 250_000_000
 
 
 @dataclass
@@ -340,8 +342,8 @@ class BAProblem:
             nc = F * (6 if self.n_trans else 3) + (self.n_params - self.off_f)
             fc = self.frame_col[self.obs.frame]
             key = self.track_col[self.obs.track][fc >= 0] * max(F, 1) + fc[fc >= 0]
-            self._dense_ok = bool(nc <= DENSE_SCHUR_MAX_COLUMNS
-                                  and 3 * P * nc <= DENSE_SCHUR_MAX_ENTRIES
+            self._dense_ok = bool(3 * P * nc <= DENSE_SCHUR_MAX_ENTRIES
+                                  and 3 * P * nc * nc <= DENSE_SCHUR_MAX_FLOPS
                                   and np.unique(key).size == key.size)
         return self._dense_ok
 

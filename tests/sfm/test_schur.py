@@ -207,3 +207,13 @@ def test_principal_point_std_of_a_frame_subset_is_no_smaller():
                                  replace(opts, max_schur_frames=5), 0.5)
     assert np.all(np.isfinite(few)) and np.all(few >= full - 1e-9)
     assert np.any(few > 1.01 * full)
+
+
+def test_schur_takes_the_sparse_build_beyond_the_dense_limits(monkeypatch):
+    import sfm.bundle_adjustment as ba_module
+
+    prob, x, t = _problem()
+    monkeypatch.setattr(ba_module, "DENSE_SCHUR_MAX_FLOPS", 3 * prob.tracks.size)
+    J = prob.jacobian(x, t)
+    pre = prob.schur(J, 1e-10)
+    assert not prob._dense_schur() and not isinstance(pre.G, np.ndarray)
