@@ -328,9 +328,24 @@ def _pipeline_options(variant: str, threads: int | None):
     return PipelineOptions(threads=threads, **OUR_VARIANTS[variant])
 
 
+def save_tracks(path: Path, result, clip: ClipInput) -> None:
+    """The SfM's inputs of one run (tracks, visibility, dynamic probabilities and decisions,
+    image size, fps, the GT trajectory's path) for `benchmarks/sfm_saved_tracks.py`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, tracks=result.tracks, visible=result.visible,
+                        dynamic=result.dynamic, is_dynamic=result.is_dynamic,
+                        image_size=np.array(result.image_size), fps=result.fps,
+                        gt_tum=str(clip.gt_tum) if clip.gt_tum is not None else "",
+                        clip=clip.name, group=clip.group)
+    tmp.replace(path)
+
+
 def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
-             preview_path: Path | None = None) -> dict[str, Any]:
-    """One of OUR_VARIANTS on one clip: its row (never raises for a pipeline error)."""
+             preview_path: Path | None = None, tracks_dir: Path | None = None
+             ) -> dict[str, Any]:
+    """One of OUR_VARIANTS on one clip: its row (never raises for a pipeline error); the
+    SfM's inputs saved in tracks_dir when given (`save_tracks`)."""
     from runtime import Pipeline
     from runtime.sessions import ModelsMissingError
 
@@ -349,6 +364,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
                    note=f"error: {type(err).__name__}: {err}", error=traceback.format_exc())
         return row
     row["wall_s"] = time.perf_counter() - start
+    if tracks_dir is not None:
+        save_tracks(tracks_dir / f"{clip.name}_{variant}.npz", result, clip)
     row.update(status=result.status, time_s=dict(result.timings_s),
                focal_px=result.intrinsics[0],
                tracks_dynamic=int(result.is_dynamic.sum()), tracks=int(len(result.is_dynamic)),
@@ -711,6 +728,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--work-dir", type=Path, default=ROOT / "out/end_to_end")
     p.add_argument("--images", type=Path, default=ROOT / "docs/images",
                    help="previews go here as e2e_<clip>.png")
+    p.add_argument("--save-tracks", type=Path, default=None, metavar="DIR",
+                   help="save each of our runs' SfM inputs here as <clip>_<variant>.npz, "
+                        "for benchmarks/sfm_saved_tracks.py")
     p.add_argument("--from-json", type=Path, nargs="+", default=None,
                    help="run nothing: combine the rows of these result files (later files "
                         "replace earlier rows of the same clip and method), print, write")
@@ -783,7 +803,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 preview = (args.images / f"e2e_{clip.name}.png"
                            if clip.group in ("davis", "clips", "static_camera")
                            and not any("preview" in r for r in done.values()) else None)
-                row = run_ours(variant, clip, args.threads, preview)
+                row = run_ours(variant, clip, args.threads, preview, args.save_tracks)
                 done[key] = row
             log.info("  %-18s %s", variant, _brief(row))
             rows.append(row)

@@ -1,0 +1,57 @@
+"""The saved-tracks SfM benchmark: option overrides, and a saved synthetic clip
+reconstructed from its file with its GT scored."""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from benchmarks.common import BenchmarkError
+from benchmarks.end_to_end import save_tracks
+from benchmarks.sfm_saved_tracks import apply_overrides, load_saved, main
+from sfm.pipeline import PipelineOptions
+from sfm.synthetic import make_synthetic_clip
+from sfm.tum import write_tum
+
+
+def test_overrides_set_nested_fields_and_reject_unknown_ones():
+    opts = apply_overrides(PipelineOptions(), ["bundle_adjustment.inner_point_iterations=2",
+                                               "bundle_adjustment.loss=huber",
+                                               "workers=3"])
+    assert opts.bundle_adjustment.inner_point_iterations == 2
+    assert opts.bundle_adjustment.loss == "huber" and opts.workers == 3
+    assert PipelineOptions().bundle_adjustment.inner_point_iterations == 0  # not shared
+    for bad in ("bundle_adjustment.nope=1", "nope=1", "workers"):
+        with pytest.raises(BenchmarkError):
+            apply_overrides(PipelineOptions(), [bad])
+
+
+@dataclass
+class _Clip:
+    name: str
+    group: str
+    gt_tum: Path
+
+
+def test_a_saved_clip_is_reconstructed_and_scored(tmp_path):
+    clip = make_synthetic_clip(3, num_frames=12, num_tracks=150, dynamic_fraction=0.0,
+                               image_size=(320, 240))
+    gt = tmp_path / "gt.txt"
+    write_tum(gt, np.arange(12) / 24.0, clip.world_from_cam)
+    result = SimpleNamespace(tracks=clip.tracks.astype(np.float32), visible=clip.visible,
+                             dynamic=np.full(150, 0.1, np.float32),
+                             is_dynamic=np.zeros(150, bool), image_size=(320, 240), fps=24.0)
+    saved = tmp_path / "tracks" / "synthetic_default.npz"
+    save_tracks(saved, result, _Clip("synthetic", "static", gt))
+    assert load_saved(saved)["image_size"] == (320, 240)
+    out = tmp_path / "out.json"
+    assert main([str(saved.parent), "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    (row,) = report["rows"]
+    assert row["status"] == "ok" and row["registered"] == "12/12" and not row["failed"]
+    assert row["ate_pct"] < 2.0
+    assert report["totals"]["clips"] == 1 and report["totals"]["failures"] == 0
+    assert main([str(tmp_path / "empty")]) == 2  # nothing saved there: one clear error
