@@ -355,11 +355,11 @@ class BAProblem:
             blocks = self._blocks[1]
         else:  # a Jacobian this problem did not just compute: read its entries back
             blocks = np.zeros(self._row_mask.shape)
-            blocks[self._row_mask] = J.data[:int(self._row_mask.sum())]
+            blocks[self._row_mask] = J.data[:self._n_obs_entries]
         F = self.free_frames.size
         k = self.n_params - self.off_f
         prior_diag = np.zeros(c * F + k)
-        pos = int(self._row_mask.sum())
+        pos = self._n_obs_entries
         if self.has_pp_prior:
             prior_diag[c * F + self.off_c - self.off_f + np.arange(2)] = J.data[pos:pos + 2] ** 2
             pos += 2
@@ -445,13 +445,14 @@ class BAProblem:
         c = 6 if self.n_trans else 3
         self._row_mask = np.ones((M, 2, c + 3 + self.n_params - self.off_f), bool)
         self._row_mask[~free, :, :c] = False
+        self._n_obs_entries = int(self._row_mask.sum())
         cols = np.empty(self._row_mask.shape, np.int64)
         cols[:, :, :3] = (3 * fc[:, None, None] + np.arange(3))
         if self.n_trans:
             cols[:, :, 3:6] = self.off_t + 3 * fc[:, None, None] + np.arange(3)
         cols[:, :, c:c + 3] = self.off_X + 3 * pc[:, None, None] + np.arange(3)
         cols[:, :, c + 3:] = np.arange(self.off_f, self.n_params)
-        if not np.array_equal(cols[self._row_mask], self._indices[:self._row_mask.sum()]):
+        if not np.array_equal(cols[self._row_mask], self._indices[:self._n_obs_entries]):
             raise AssertionError("BA Jacobian pattern is not in per-observation block order")
         self._blocks: tuple[csr_matrix, np.ndarray] | None = None
 

@@ -81,6 +81,10 @@ def test_schur_from_observation_blocks_matches_the_sparse_build(refine_pp, fix_t
     y, g = rng.normal(size=prob.n_params), rng.normal(size=prob.n_params)
     assert np.allclose(dense.to_x(y), sparse.to_x(y), rtol=1e-7, atol=1e-9)
     assert np.allclose(dense.from_x_dual(g), sparse.from_x_dual(g), rtol=1e-7, atol=1e-9)
+    # a Jacobian other than the last one computed is read back from its entries
+    prob.jacobian(x + 1e-3, t)
+    again = prob.schur(J, 1e-10)
+    assert np.array_equal(again.L, dense.L) and np.array_equal(again.G, dense.G)
 
 
 def test_columns_must_partition():
