@@ -336,7 +336,7 @@ def save_tracks(path: Path, result, clip: ClipInput) -> None:
     np.savez_compressed(tmp, tracks=result.tracks, visible=result.visible,
                         dynamic=result.dynamic, is_dynamic=result.is_dynamic,
                         image_size=np.array(result.image_size), fps=result.fps,
-                        gt_tum=str(clip.gt_tum) if clip.gt_tum is not None else "",
+                        gt_tum=str(Path(clip.gt_tum).resolve()) if clip.gt_tum is not None else "",
                         clip=clip.name, group=clip.group)
     tmp.replace(path)
 
