@@ -21,7 +21,9 @@ every round.
 
 S is accumulated as sum_j A_j^T A_j, A_j = Q_j H_pc_j, in dense chunks of points sorted by
 their first camera column (video tracks see a window of frames: each chunk spans few
-columns), with BLAS.
+columns), with BLAS. For small problems (`reduced_camera_system`) the same matrices come
+from the Jacobian's per-observation blocks with H_pc held dense, which avoids the sparse
+products' overhead.
 """
 
 from __future__ import annotations
@@ -197,7 +199,7 @@ class ColumnSplit:
 class ObservationBlocks:
     """BA's Jacobian as per-observation blocks (two rows per observation).
 
-    - cam: [M, 2, c] derivatives by the observing frame's c parameters (zero where the
+    - cam: [M, 2, c] derivatives by the observing frame's c parameters (ignored where the
       frame is held); frame: [M] that frame's index among the F free frames (-1: held).
     - intr: [M, 2, k] derivatives by the k shared intrinsics.
     - pt: [M, 2, 3] derivatives by the observed point; point: [M] its index (< num_points).
