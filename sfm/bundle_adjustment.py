@@ -47,7 +47,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import csr_matrix
 
 from sfm.geometry import posed_frames, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
@@ -402,58 +402,29 @@ class BAProblem:
         if (pc < 0).any():
             raise ValueError("observations of tracks outside the problem")
         free = fc >= 0
-        cols, rows = [], []
-        for axis in range(2):
-            r = 2 * np.arange(M) + axis
-            for k in range(3):
-                rows.append(r[free])
-                cols.append(3 * fc[free] + k)
-            if self.n_trans:
-                for k in range(3):
-                    rows.append(r[free])
-                    cols.append(self.off_t + 3 * fc[free] + k)
-            for k in range(3):
-                rows.append(r)
-                cols.append(self.off_X + 3 * pc + k)
-            if self.refine_focal:
-                rows.append(r)
-                cols.append(np.full(M, self.off_f))
-            if self.refine_k1:
-                rows.append(r)
-                cols.append(np.full(M, self.off_k))
-            if self.refine_pp:
-                for k in range(2):
-                    rows.append(r)
-                    cols.append(np.full(M, self.off_c + k))
-        if self.has_pp_prior:
-            rows.append(2 * M + np.arange(2))
-            cols.append(self.off_c + np.arange(2))
-        if self.anchor_col >= 0:
-            rows.append(np.array([2 * M + self.n_prior - 1]))
-            cols.append(np.array([self.anchor_col]))
-        rows = np.concatenate(rows)
-        cols = np.concatenate(cols)
-        nnz = rows.size
-        pattern = coo_matrix((np.arange(1, nnz + 1, dtype=np.float64), (rows, cols)),
-                             shape=(2 * M + self.n_prior, self.n_params)).tocsr()
-        self._indices = pattern.indices.copy()
-        self._indptr = pattern.indptr.copy()
-        self._free = free
-        # `jacobian` fills [M, 2, c + 3 + k] blocks, camera columns first, then the point's,
-        # then the intrinsics: ascending columns within each row, so the blocks' entries
-        # that the pattern keeps (not a held frame's camera columns) are in CSR order
+        # `jacobian` fills [M, 2, c + 3 + k] blocks per observation row: the frame's camera
+        # columns, the point's, then the intrinsics, which is ascending column order, so
+        # the block entries kept (all but a held frame's camera columns) are the rows' CSR
+        # entries in order; the prior rows (principal point, scale anchor) follow, one
+        # entry each
         c = 6 if self.n_trans else 3
         self._row_mask = np.ones((M, 2, c + 3 + self.n_params - self.off_f), bool)
         self._row_mask[~free, :, :c] = False
         self._n_obs_entries = int(self._row_mask.sum())
         cols = np.empty(self._row_mask.shape, np.int64)
-        cols[:, :, :3] = (3 * fc[:, None, None] + np.arange(3))
+        cols[:, :, :3] = 3 * fc[:, None, None] + np.arange(3)
         if self.n_trans:
             cols[:, :, 3:6] = self.off_t + 3 * fc[:, None, None] + np.arange(3)
         cols[:, :, c:c + 3] = self.off_X + 3 * pc[:, None, None] + np.arange(3)
         cols[:, :, c + 3:] = np.arange(self.off_f, self.n_params)
-        if not np.array_equal(cols[self._row_mask], self._indices[:self._n_obs_entries]):
-            raise AssertionError("BA Jacobian pattern is not in per-observation block order")
+        prior_cols = ([self.off_c, self.off_c + 1] if self.has_pp_prior else []) + (
+            [self.anchor_col] if self.anchor_col >= 0 else [])
+        indices = np.concatenate([cols[self._row_mask], np.array(prior_cols, np.int64)])
+        per_row = np.r_[self._row_mask.sum(axis=2).ravel(), np.ones(len(prior_cols), np.int64)]
+        index_dtype = np.int32 if max(indices.size, self.n_params) < 2**31 else np.int64
+        self._indices = indices.astype(index_dtype)
+        self._indptr = np.r_[0, np.cumsum(per_row)].astype(index_dtype)
+        self._free = free
         self._blocks: tuple[csr_matrix, np.ndarray] | None = None
 
     # --- model ------------------------------------------------------------------------
