@@ -6,7 +6,7 @@
         [--only NAME,...] [--workers 1] [--json PATH]
 
 Each file holds what `datap-run` handed its SfM (tracks and visibility in input pixels, the
-dynamic probabilities and decisions: static weight = 0 where dynamic, else 1 - probability)
+dynamic probabilities and decisions, weighed as `runtime.pipeline.sfm_static_weight` does)
 and the clip's GT trajectory. `--set` overrides `sfm.PipelineOptions` fields (nested with
 dots, values as JSON: `--set bundle_adjustment.inner_point_iterations=1`). Reported per clip
 and in total: status, registered frames, ATE / ATE % of the GT extent (Sim(3), as
@@ -35,6 +35,8 @@ if __package__ in (None, ""):  # run as a script: make the project root importab
 
 from benchmarks.common import BenchmarkError, Column, format_table, run_info, write_json  # noqa: E402
 from benchmarks.end_to_end import pose_row  # noqa: E402
+from metrics.pose import MIN_REGISTERED_FRACTION  # noqa: E402
+from runtime.pipeline import sfm_static_weight  # noqa: E402
 from sfm.pipeline import PipelineOptions  # noqa: E402
 from sfm.tum import read_tum  # noqa: E402
 
@@ -93,7 +95,7 @@ def run_saved(saved: dict[str, Any], options: PipelineOptions) -> dict[str, Any]
     """The SfM on one saved clip: its row (an SfM error is a failed row, not an exception)."""
     import sfm
 
-    weight = np.where(saved["is_dynamic"], 0.0, 1.0 - saved["dynamic"].astype(np.float64))
+    weight = sfm_static_weight(saved["is_dynamic"], saved["dynamic"])
     row: dict[str, Any] = dict(clip=saved["clip"], group=saved["group"])
     start = time.perf_counter()
     try:
@@ -111,7 +113,7 @@ def run_saved(saved: dict[str, Any], options: PipelineOptions) -> dict[str, Any]
         row.update(pose_row(gt_t, gt_poses, reg / saved["fps"], rec.world_from_cam[reg]))
     else:
         row.update(registered=f"{len(reg)}/{rec.num_frames}",
-                   failed=bool(len(reg) < 0.8 * rec.num_frames))
+                   failed=bool(len(reg) < MIN_REGISTERED_FRACTION * rec.num_frames))
     return row
 
 

@@ -46,7 +46,8 @@ from .streaming import StreamOptions, track_stream
 from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
 from .windows import image_to_model
 
-__all__ = ["Pipeline", "PipelineOptions", "SEGMENTATION_MODES", "TRACKERS", "InputError"]
+__all__ = ["Pipeline", "PipelineOptions", "SEGMENTATION_MODES", "TRACKERS", "InputError",
+           "sfm_static_weight"]
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +157,12 @@ def _focal_hypotheses_in(hypotheses: dict, scale: float) -> dict:
         if key in out:
             out[key] = [round(float(f) * scale, 2) for f in out[key]]
     return out
+
+
+def sfm_static_weight(is_dynamic: np.ndarray, dynamic: np.ndarray) -> np.ndarray:
+    """The SfM's weight of each track (is_dynamic [N] bool, dynamic [N] probability):
+    0 where it was labelled dynamic, else its static probability; [N] float64."""
+    return np.where(is_dynamic, 0.0, 1.0 - np.asarray(dynamic, np.float64))
 
 
 def _scale_intrinsics(intrinsics: tuple[float, float, float, float], from_size: tuple[int, int],
@@ -379,7 +386,7 @@ class Pipeline:
         intrinsics = self.options.intrinsics
         if intrinsics is not None:
             intrinsics = _scale_intrinsics(intrinsics, input_size, read_size)
-        weight = np.where(is_dynamic, 0.0, 1.0 - dyn_prob)
+        weight = sfm_static_weight(is_dynamic, dyn_prob)
         if (weight > 0).sum() < 8:
             raise InputError("almost every track moves with the scene: nothing static to "
                              "reconstruct the camera from")
