@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-__all__ = ["parallel_map", "in_worker", "default_workers"]
+__all__ = ["parallel_map", "in_worker", "can_fork", "default_workers", "BackgroundJob"]
 
 _job: Callable[[Any], Any] | None = None  # the function the forked workers run
 _items: Sequence[Any] = ()
@@ -72,3 +73,75 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
         # a caller that stops early (an error, a cancelled run) drops the jobs not started
         pool.shutdown(wait=True, cancel_futures=True)
         _job, _items = None, ()
+
+
+def can_fork() -> bool:
+    """Whether `BackgroundJob` can run its job in a child process from here."""
+    return not _in_worker and "fork" in multiprocessing.get_all_start_methods()
+
+
+def _run_in_child(fn: Callable[[], Any], conn) -> None:
+    _mark_worker()
+    try:
+        outcome = ("ok", fn())
+    except BaseException as err:  # noqa: BLE001 -- handed to the parent, raised there
+        err.add_note(f"raised in a background process:\n{traceback.format_exc()}")
+        outcome = ("error", err)
+    try:
+        conn.send(outcome)
+    except Exception as err:  # noqa: BLE001 -- e.g. a result that does not pickle
+        conn.send(("error", RuntimeError(f"background job result not sent: {err}")))
+    finally:
+        conn.close()
+
+
+class BackgroundJob:
+    """fn() in a forked child process while the caller works on something else.
+
+    `result()` waits for it and returns its value or raises its exception (once: call it
+    once); `cancel()` stops it. Where a child cannot be forked (no fork, `start=False`, or
+    already inside a worker), fn runs in this process when `result()` is called, so the
+    caller's code is the same either way. fn may be a closure (the child inherits it by
+    fork); its result is pickled back.
+    """
+
+    def __init__(self, fn: Callable[[], Any], start: bool = True):
+        self._fn = fn
+        self._process = None
+        self._conn = None
+        if start and can_fork():
+            ctx = multiprocessing.get_context("fork")
+            receive, send = ctx.Pipe(duplex=False)
+            self._process = ctx.Process(target=_run_in_child, args=(fn, send), daemon=True)
+            self._process.start()
+            send.close()
+            self._conn = receive
+
+    @property
+    def forked(self) -> bool:
+        """Whether fn runs in a child process."""
+        return self._process is not None
+
+    def result(self) -> Any:
+        """fn's return value (its exception is raised here)."""
+        if self._process is None:
+            return self._fn()
+        try:
+            outcome = self._conn.recv()
+        except EOFError:  # the child died without a word (killed, out of memory)
+            outcome = None
+        finally:
+            self._conn.close()
+            self._process.join()
+        if outcome is None:
+            raise RuntimeError(f"background job died (exit code {self._process.exitcode})")
+        if outcome[0] == "ok":
+            return outcome[1]
+        raise outcome[1]
+
+    def cancel(self) -> None:
+        """Stop the child, if there is one and it is still running."""
+        if self._process is not None and self._process.is_alive():
+            self._process.terminate()
+            self._process.join()
+            self._conn.close()

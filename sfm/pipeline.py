@@ -53,7 +53,7 @@ from sfm.geometry import bearings_from_pixels, posed_frames, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.keyframes import KeyframeOptions, keyframe_indices, register_by_pnp
-from sfm.parallel import in_worker, parallel_map
+from sfm.parallel import BackgroundJob, can_fork, in_worker, parallel_map
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
 from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
 from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
@@ -430,17 +430,40 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
     logger.info("focal search: a second basin at %.1f px; stages 2-7 run from both",
                 alternative_px)
     starts = {"start_px": [camera.fx, alternative_px]}
-    first = _attempt_at(ts, static, camera, given, opts, run, stats)
+    # the two runs are independent: with a second core the second basin's runs in a forked
+    # child meanwhile. Same result as one after the other: the child is a worker, so its
+    # stages run serially, and every stage gives the same result with any worker count.
+    forking = opts.workers > 1 and can_fork()
+    second_run = _Run(None, tuple(run.skip)) if forking else run  # progress: the parent's
+    run_opts = replace(opts, workers=opts.workers - 1) if forking else opts
+
+    def second_attempt() -> tuple[Reconstruction | SfmError, dict[str, float]]:
+        rec = _attempt_at(ts, static, second_camera, given, run_opts, second_run,
+                          second_stats)
+        return rec, second_run.timings  # the child's: its copy of second_run is not ours
+
+    background = BackgroundJob(second_attempt, start=forking)
+    second: Reconstruction | SfmError | None = None
+    try:
+        first = _attempt_at(ts, static, camera, given, run_opts, run, stats)
+        # a first run without a 3D path has nothing to compare with: the second is dropped
+        if isinstance(first, SfmError) or first.status == "ok":
+            second, second_timings = background.result()
+            if forking:  # the child's stage seconds count too, as when the runs take turns
+                for name, seconds in second_timings.items():
+                    run.timings[name] = run.timings.get(name, 0.0) + seconds
+                if isinstance(second, Reconstruction):
+                    second.timings_s = run.timings
+    finally:
+        background.cancel()
     if isinstance(first, SfmError):  # the second basin may still give a reconstruction
         logger.info("the run from the best basin failed (%s)", first)
-        second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
         if isinstance(second, SfmError):
             raise first
         second.stats["focal_hypotheses"] = {**starts, "first_failed": str(first), "kept": 1}
         return second
-    if first.status != "ok":  # no 3D path at the best basin's focal: nothing to compare
+    if first.status != "ok":
         return first
-    second = _attempt_at(ts, static, second_camera, given, opts, run, second_stats)
     if isinstance(second, SfmError):
         first.stats["focal_hypotheses"] = {**starts, "second_failed": str(second), "kept": 0}
         return first

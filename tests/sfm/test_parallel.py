@@ -1,12 +1,14 @@
 """Forked jobs: same results in the same order as a serial map, closures allowed, errors
-passed back, no nesting, and the children know they are workers."""
+passed back, no nesting, and the children know they are workers; a background job beside
+the caller's own work."""
 
 import os
+import time
 
 import numpy as np
 import pytest
 
-from sfm.parallel import default_workers, in_worker, parallel_map
+from sfm.parallel import BackgroundJob, can_fork, default_workers, in_worker, parallel_map
 
 
 def test_results_match_a_serial_map_in_order_and_come_from_other_processes():
@@ -55,3 +57,45 @@ def test_a_caller_that_stops_early_leaves_the_pool_usable_again():
     results.close()  # e.g. a cancelled run
     assert list(parallel_map(lambda i: (i, in_worker()), [0, 1], workers=2)) == [
         (0, True), (1, True)]
+
+
+def test_a_background_job_runs_in_a_child_beside_the_caller():
+    data = np.arange(5.0)
+    job = BackgroundJob(lambda: (float(data.sum()), os.getpid(), in_worker()))
+    assert job.forked == can_fork()
+    mine = float((data ** 2).sum())  # the caller's own work meanwhile
+    total, pid, flag = job.result()
+    assert (mine, total) == (30.0, 10.0)
+    assert pid != os.getpid() and flag and not in_worker()
+
+
+def test_a_background_job_not_started_runs_here_when_asked():
+    job = BackgroundJob(lambda: (os.getpid(), in_worker()), start=False)
+    assert not job.forked
+    assert job.result() == (os.getpid(), False)
+
+
+def test_a_background_job_inside_a_worker_runs_in_that_worker():
+    def outer(i: int) -> bool:
+        job = BackgroundJob(os.getpid)
+        return not job.forked and job.result() == os.getpid()
+
+    assert all(parallel_map(outer, [0, 1], workers=2))
+
+
+def test_a_background_error_is_raised_by_result_with_the_child_traceback():
+    def fails() -> None:
+        raise KeyError("no such frame")
+
+    job = BackgroundJob(fails)
+    with pytest.raises(KeyError, match="no such frame") as info:
+        job.result()
+    assert any("background process" in note for note in getattr(info.value, "__notes__", []))
+
+
+def test_cancel_stops_a_running_background_job():
+    job = BackgroundJob(lambda: time.sleep(60))
+    start = time.perf_counter()
+    job.cancel()
+    assert time.perf_counter() - start < 10
+    job.cancel()  # twice is harmless

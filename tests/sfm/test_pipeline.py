@@ -370,6 +370,21 @@ def test_the_best_basin_run_stays_when_the_second_fits_worse(monkeypatch):
     assert rec.stats["self_calibration"]["source"] == "focal_search"
 
 
+def test_the_two_basin_runs_side_by_side_give_the_serial_result(monkeypatch):
+    # workers=2: the second basin's run in a forked child while the first runs here
+    clip, serial = _held_focal_runs(monkeypatch, 0.75, 1.0)
+    xy, labels, _ = corrupt_tracks(clip.tracks, clip.visible, clip.dynamic, clip.image_size,
+                                   seed=4)
+    side = _run(clip, labels=labels, tracks=xy, options=PipelineOptions(workers=2))
+    assert side.stats["focal_hypotheses"] == serial.stats["focal_hypotheses"]
+    np.testing.assert_array_equal(side.cam_from_world, serial.cam_from_world)
+    np.testing.assert_array_equal(side.points, serial.points)
+    assert side.camera == serial.camera
+    # the child's stage seconds are counted: BA ran in both runs
+    assert side.timings_s["bundle_adjustment"] > 0 and set(side.timings_s) == set(
+        serial.timings_s)
+
+
 def test_no_second_run_without_a_second_basin_within_the_ratio(monkeypatch):
     clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
     _search_with_two_basins(monkeypatch, clip.K[0, 0], 1.6 * clip.K[0, 0])  # 0.6 vs 0.5
