@@ -85,38 +85,37 @@ def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
     b0 = np.minimum(np.floor(pos).astype(np.int64), num_bins - 2)
     frac = pos - b0
     xc, yc = np.round(xi / cell).astype(np.int64), np.round(yi / cell).astype(np.int64)
-    num = np.zeros((num_bins, hc, wc), np.float32)
-    den = np.zeros((num_bins, hc, wc), np.float32)
+    # the grid as an image of 2 * num_bins channels (bin b: numerator in channel 2b,
+    # weight in 2b + 1), so that OpenCV blurs and slices every bin in one call each
+    grid = np.zeros((hc, wc, num_bins, 2), np.float32)
+    flat = grid.reshape(-1, 2)
     for b, wb in ((b0, 1.0 - frac), (b0 + 1, frac)):
-        np.add.at(num, (b, yc, xc), wb * log_ratio)
-        np.add.at(den, (b, yc, xc), wb)
+        cells = (yc * wc + xc) * num_bins + b
+        # bincount, not np.add.at (several times slower)
+        flat[:, 0] += np.bincount(cells, wb * log_ratio, flat.shape[0]).astype(np.float32)
+        flat[:, 1] += np.bincount(cells, wb, flat.shape[0]).astype(np.float32)
     # the kernel's peak value, so that prior_points is in units of "points right here"
     peak = 1.0 / (2 * np.pi * sigma_c ** 2)
     ksize = int(2 * np.ceil(3 * sigma_c) + 1)
-    for grid in (num, den):
-        for b in range(num_bins):
-            grid[b] = cv2.GaussianBlur(grid[b], (ksize, ksize), sigma_c,
-                                       borderType=cv2.BORDER_CONSTANT)
-        # Gaussian of one bin along log depth (bins are depth_sigma apart)
-        padded = np.pad(grid, ((1, 1), (0, 0), (0, 0)))
-        grid[:] = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
+    grid = cv2.GaussianBlur(grid.reshape(hc, wc, -1), (ksize, ksize), sigma_c,
+                            borderType=cv2.BORDER_CONSTANT).reshape(hc, wc, num_bins, 2)
+    # Gaussian of one bin along log depth (bins are depth_sigma apart)
+    padded = np.pad(grid, ((0, 0), (0, 0), (1, 1), (0, 0)))
+    grid = 0.25 * padded[:, :, :-2] + 0.5 * padded[:, :, 1:-1] + 0.25 * padded[:, :, 2:]
     # slice: linear in the image (remap at x / cell, y / cell), linear between two bins
-    pix = np.clip((logd - lo) / depth_sigma, 0, num_bins - 1)
-    p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
-    pf = (pix - p0).astype(np.float32)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    map_x, map_y = xs / cell, ys / cell
-    num_s = np.zeros((h, w), np.float32)
-    den_s = np.zeros((h, w), np.float32)
-    for b in np.unique(np.concatenate([p0[valid], p0[valid] + 1])):
-        weight = np.where(p0 == b, 1 - pf, 0) + np.where(p0 + 1 == b, pf, 0)
-        num_s += weight * cv2.remap(num[b], map_x, map_y, cv2.INTER_LINEAR)
-        den_s += weight * cv2.remap(den[b], map_x, map_y, cv2.INTER_LINEAR)
+    sliced = cv2.remap(np.ascontiguousarray(grid.reshape(hc, wc, -1)), xs / cell, ys / cell,
+                       cv2.INTER_LINEAR).reshape(-1, 2)  # [h * w * num_bins, 2]
+    pixels = np.flatnonzero(valid)
+    pix = np.clip((logd.ravel()[pixels] - lo) / depth_sigma, 0, num_bins - 1)
+    p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
+    pf = (pix - p0).astype(np.float32)[:, None]
+    lower = pixels * num_bins + p0
+    at = (1 - pf) * sliced[lower] + pf * sliced[lower + 1]  # [n, 2]
     prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
-    out[:] = num_s / (den_s + prior)
-    confidence = np.asarray(den_s / (den_s + prior), np.float64)
-    out[~valid] = 0.0
-    confidence[~valid] = 0.0
+    confidence = np.zeros((h, w))
+    out.ravel()[pixels] = at[:, 0] / (at[:, 1] + prior)
+    confidence.ravel()[pixels] = at[:, 1] / (at[:, 1] + prior)
     return out, confidence
 
 
