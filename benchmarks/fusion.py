@@ -428,6 +428,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="multi-view depth check before static fusion: "
                              "'off' or REL_TOL,MIN_AGREEING[,avg][,median] (median: of the "
                              "median depth; default: FusionOptions')")
+    parser.add_argument("--max-static-frames", type=int,
+                        default=FusionOptions.max_static_frames,
+                        help="static cloud from at most this many evenly spaced frames (0: all)")
     parser.add_argument("--consistency-offsets", default=None,
                         help="neighbour frames of the depth check, comma list (default "
                              f"{','.join(map(str, ConsistencyOptions.offsets))})")
@@ -467,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                                         int(v) for v in args.offsets.split(","))}),
                                     prior_check_parallax=args.prior_check_parallax),
                                 static_method=args.static_method, min_views=args.min_views,
+                                max_static_frames=args.max_static_frames,
                                 consistency=consistency_option(args.consistency,
                                                                args.consistency_offsets))
         if args.render_seed is not None:

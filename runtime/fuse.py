@@ -122,6 +122,8 @@ def _parser() -> argparse.ArgumentParser:
                    default=d.correction.sigma_spacings if d.correction else 0.0,
                    help="correct each aligned depth map towards its static SfM points: "
                         "spatial sigma in track spacings (0: scale and shift only)")
+    p.add_argument("--max-static-frames", type=int, default=d.max_static_frames,
+                   help="static cloud from at most this many evenly spaced frames (0: all)")
     p.add_argument("--no-depth-maps", action="store_true",
                    help="do not rewrite depth/*.npy")
     p.add_argument("--threads", type=int, default=None,
@@ -149,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                                 dynamic_stride_px=args.dynamic_stride,
                                 outlier_std_ratio=args.outlier_std,
                                 dynamic=not args.no_dynamic,
+                                max_static_frames=args.max_static_frames,
                                 correction=(CorrectionOptions(
                                     sigma_spacings=args.correction_sigma)
                                     if args.correction_sigma != 0 else None),

@@ -69,6 +69,10 @@ class FusionOptions:
     consistency: ConsistencyOptions | None = ConsistencyOptions()  # the static part fused
     #   from depth that two neighbour frames' depth confirms to 4 % (runtime/
     #   multiview_depth.py; benchmarks/fusion.py); None: off
+    max_static_frames: int = 0  # the static cloud from at most this many evenly spaced
+    #   registered frames (their depth refined and checked against each other; the others
+    #   give dynamic points only, from their aligned depth): a long clip's neighbouring
+    #   frames see the same surfaces; 0: every frame
     chunk_frames: int = 32  # a fresh TSDF volume every this many frames, its points kept:
     #                         memory stays bounded on long clips (the grid grows with the
     #                         surface it has seen; the legacy volume of one 48-frame 320x240
@@ -78,6 +82,9 @@ class FusionOptions:
         for name in ("voxel_frac", "trunc_voxels", "max_depth_frac", "outlier_std_ratio"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.max_static_frames < 0:
+            raise ValueError(f"max_static_frames must be >= 0 (0 = every frame), got "
+                             f"{self.max_static_frames}")
         if self.chunk_frames < 0:
             raise ValueError(f"chunk_frames must be >= 0 (0 = one volume), got "
                              f"{self.chunk_frames}")

@@ -336,7 +336,8 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
                              points: list[tuple[np.ndarray, np.ndarray]] | None = None,
                              prior_sigma: Callable[[int], np.ndarray] | None = None,
                              progress: Callable[[int], None] | None = None,
-                             in_place: bool = False, workers: int = 1
+                             in_place: bool = False, workers: int = 1,
+                             only: np.ndarray | None = None
                              ) -> tuple[np.ndarray, np.ndarray]:
     """Aligned depths [T, h, w] refined where neighbour frames confirm them.
 
@@ -353,6 +354,8 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
     in_place: write the result into depths (a float32 array; a frame's refinement reads
     only its own depth, so the result is the same) instead of a copy of it.
     workers: frames swept in this many forked processes (`sfm.parallel`; same result).
+    only: [T] bool, the frames to refine (None: all); the others keep their depth but
+    still serve as neighbours.
     Returns the depths [T, h, w] float32 and the mean weight the matched depth got over
     each frame's matched pixels (0 where none) [T].
     """
@@ -404,8 +407,12 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
         return blended, float(np.mean(w_match))
 
     weight = np.zeros(T)
+    todo = np.arange(T) if only is None else np.flatnonzero(only)
+    if progress is not None and T > len(todo):
+        progress(T - len(todo))
     # runs of 4 frames per worker: neighbours' greys mostly converted once, progress often
-    for t, (blended, w_t) in enumerate(parallel_map(refine, range(T), workers, 4)):
+    for t, (blended, w_t) in zip(todo, parallel_map(refine, list(todo), workers, 4),
+                                 strict=True):
         if blended is not None:
             out[t] = blended
             weight[t] = w_t

@@ -46,12 +46,12 @@ from .fusion import (
     median_depth,
 )
 from .multiview_depth import CheckedDepths
-from .photometric_depth import refine_depth_photometric
+from .photometric_depth import posed_depth_frames, refine_depth_photometric
 
 __all__ = ["SceneCloud", "FusionInputs", "FusionInputsMissing", "FUSION_INPUTS_FILE",
            "DEPTH_DIR", "SUSPECT_DEPTH_AGREEMENT", "align_frame_depths", "aligned_sigma",
            "depth_agreement", "frame_points", "inputs_depth_agreement", "dynamic_masks",
-           "fuse_scene", "fuse_inputs", "fusion_passes",
+           "fuse_scene", "fuse_inputs", "fusion_passes", "static_fusion_frames",
            "mask_radius_for", "save_fusion_inputs", "load_fusion_inputs", "save_depth_maps"]
 
 MIN_ALIGN_POINTS = 8  # static points a frame needs for its scale and shift
@@ -235,19 +235,32 @@ def mask_radius_for(visible: np.ndarray, work_size: tuple[int, int]) -> float:
     return MASK_RADIUS_SPACINGS * max(float(np.sqrt(w * h / per_frame)), 2.0)
 
 
+def static_fusion_frames(usable: np.ndarray, max_frames: int) -> np.ndarray | None:
+    """Indices [K] of at most max_frames evenly spaced usable frames (usable [T] bool), the
+    first and last among them; None when every frame may be used (max_frames 0, or no
+    more usable frames than that)."""
+    frames = np.flatnonzero(usable)
+    if max_frames <= 0 or len(frames) <= max_frames:
+        return None
+    pick = np.unique(np.round(np.linspace(0, len(frames) - 1, max_frames)).astype(np.int64))
+    return frames[pick]
+
+
 def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.ndarray,
                K: np.ndarray, world_from_cam: np.ndarray,
                options: FusionOptions | None = None,
                progress: Progress | None = None,
-               static_depths: np.ndarray | CheckedDepths | None = None) -> SceneCloud:
+               static_depths: np.ndarray | CheckedDepths | None = None,
+               static_frames: np.ndarray | None = None) -> SceneCloud:
     """Static cloud plus per-frame dynamic points of a reconstructed clip.
 
     frames [T, h, w, 3] uint8 RGB; aligned_depths [T, h, w] (NaN = none); dyn_masks
     [T, h, w] bool; K [3, 3] at the work resolution; world_from_cam [T, 4, 4];
     static_depths [T, h, w]: the depth the static part is fused from, when it is not
     aligned_depths (the multi-view check drops movers, whose points come from
-    aligned_depths). progress(n) after each frame of each pass (2 T in all with dynamic
-    points, else T).
+    aligned_depths). static_frames [K]: the static part from these frames only
+    (static_depths then holds theirs, [K, h, w]). progress(n) after each frame of each
+    pass (2 T in all with dynamic points, else T).
     """
     options = options or FusionOptions()
     static_depths = aligned_depths if static_depths is None else static_depths
@@ -255,8 +268,19 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
     median = median_depth(aligned_depths)
     fuse = fuse_static_points if options.static_method == "voxels" else fuse_static
-    static_pts, static_col = fuse(frames, static_depths, ~dyn_masks, K, world_from_cam,
-                                  options, progress, median=median)
+    if static_frames is None:
+        static_pts, static_col = fuse(frames, static_depths, ~dyn_masks, K, world_from_cam,
+                                      options, progress, median=median)
+    else:
+        if len(static_depths) != len(static_frames):
+            raise ValueError(f"static_depths holds {len(static_depths)} frames for "
+                             f"{len(static_frames)} static_frames")
+        static_pts, static_col = fuse(frames[static_frames], static_depths,
+                                      ~dyn_masks[static_frames], K,
+                                      world_from_cam[static_frames], options, progress,
+                                      median=median)
+        if progress is not None:
+            progress(len(frames) - len(static_frames))
     if len(static_pts) and np.isfinite(median):
         static_pts, static_col = clean_cloud(static_pts, static_col,
                                              options.voxel_frac * median, options)
@@ -331,6 +355,14 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                           radius, aligned if options.mask_depth_rel > 0 else None,
                           options.mask_depth_rel or 1.0)
     world_from_cam = np.where(ok[:, None, None], inputs.world_from_cam, np.nan)
+    static_frames = None
+    if options.max_static_frames > 0:
+        static_frames = static_fusion_frames(posed_depth_frames(aligned, world_from_cam)[0],
+                                             options.max_static_frames)
+    refine_only = None
+    if static_frames is not None:
+        refine_only = np.zeros(len(aligned), bool)
+        refine_only[static_frames] = True
     if options.photometric is not None:
         points = [frame_points(inputs.tracks, inputs.visible, inputs.sfm_points, static_ok,
                                cam_from_world, t) for t in range(len(aligned))]
@@ -344,13 +376,17 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
                                               world_from_cam, masks, options.photometric,
                                               points=points, prior_sigma=prior_sigma,
                                               progress=progress, in_place=True,
-                                              workers=workers)
-    checked = None
+                                              workers=workers, only=refine_only)
+    # the static frames' depths (a copy of at most max_static_frames of them), checked
+    # against each other: neighbours in the check are neighbours among them
+    static_depths = aligned if static_frames is None else aligned[static_frames]
+    static_poses = world_from_cam if static_frames is None else world_from_cam[static_frames]
     if options.consistency is not None:  # the median only where the tolerance needs it
         median = median_depth(aligned) if options.consistency.tol_of == "median" else None
-        checked = CheckedDepths(aligned, inputs.K, world_from_cam, options.consistency, median)
+        static_depths = CheckedDepths(static_depths, inputs.K, static_poses,
+                                      options.consistency, median)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
-                       progress, static_depths=checked)
+                       progress, static_depths=static_depths, static_frames=static_frames)
     return cloud, aligned, fit
 
 

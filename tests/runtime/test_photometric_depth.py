@@ -73,6 +73,21 @@ def test_a_wrong_prior_depth_is_pulled_onto_the_plane(coarse_scale):
                                  in_place=True)
 
 
+def test_only_the_chosen_frames_are_refined_and_the_others_still_serve_as_neighbours():
+    frames, K, poses = _scene()
+    prior = np.full((5, H, W), Z * 1.15, np.float32)
+    masks = np.zeros((5, H, W), bool)
+    every, weight_every = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    only = np.array([False, False, True, False, True])
+    reported = []
+    some, weight_some = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS,
+                                                 only=only, progress=reported.append)
+    np.testing.assert_array_equal(some[only], every[only])  # frames 1 and 3 as neighbours
+    np.testing.assert_array_equal(weight_some[only], weight_every[only])
+    np.testing.assert_array_equal(some[~only], prior[~only])
+    assert weight_some[~only].max() == 0 and sum(reported) == 5
+
+
 def test_masked_unaligned_and_textureless_pixels_keep_their_depth():
     frames, K, poses = _scene()
     prior = np.full((5, H, W), Z * 1.15, np.float32)

@@ -1,5 +1,7 @@
 """Scene fusion: per-frame alignment onto SfM points, masks from tracks, fusion inputs I/O."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -7,6 +9,8 @@ from scipy.spatial import cKDTree
 import synth
 from runtime.depth_correction import CorrectionOptions
 from runtime.fusion import FusionOptions, backproject
+from runtime.multiview_depth import ConsistencyOptions
+from runtime.photometric_depth import PhotometricOptions
 from runtime.results import Result
 from runtime.scene_fusion import (
     FUSION_INPUTS_FILE,
@@ -21,6 +25,7 @@ from runtime.scene_fusion import (
     load_fusion_inputs,
     mask_radius_for,
     save_fusion_inputs,
+    static_fusion_frames,
 )
 
 
@@ -128,6 +133,47 @@ def test_fused_scene_lies_on_the_true_surfaces(clip):
     static_only, _, _ = fuse_inputs(_inputs(clip, rel),
                                     FusionOptions(dynamic=False, voxel_frac=0.03))
     assert len(static_only.dynamic_points) == 0 and len(static_only.static_points) > 300
+
+
+def test_static_frames_are_evenly_spaced_among_the_usable_ones():
+    usable = np.ones(10, bool)
+    usable[[0, 5]] = False
+    np.testing.assert_array_equal(static_fusion_frames(usable, 3), [1, 6, 9])
+    assert static_fusion_frames(usable, 0) is None  # 0: every frame
+    assert static_fusion_frames(usable, 8) is None  # no more usable frames than that
+    with pytest.raises(ValueError, match="max_static_frames"):
+        FusionOptions(max_static_frames=-1)
+
+
+def test_a_static_cloud_from_fewer_frames_keeps_every_frames_dynamic_points(clip):
+    rel, _ = _affine(clip.depth)
+    # neighbours near enough for 8 frames, in the sweep and (among the 4 chosen) the check
+    options = FusionOptions(dynamic_stride_px=1, voxel_frac=0.01, max_static_frames=4,
+                            photometric=PhotometricOptions(offsets=(-2, -1, 1, 2)),
+                            consistency=ConsistencyOptions(offsets=(-2, -1, 1, 2)))
+    reported = []
+    cloud, aligned, _ = fuse_inputs(_inputs(clip, rel), options, progress=reported.append)
+    full, aligned_full, _ = fuse_inputs(_inputs(clip, rel), replace(options,
+                                                                   max_static_frames=0))
+    chosen = static_fusion_frames(np.ones(clip.num_frames, bool), 4)
+    np.testing.assert_array_equal(chosen, [0, 2, 5, 7])
+    others = np.setdiff1d(np.arange(clip.num_frames), chosen)
+    # the chosen frames refined as in the full run; the others keep their aligned depth
+    np.testing.assert_array_equal(aligned[chosen], aligned_full[chosen])
+    assert not np.array_equal(aligned[others], aligned_full[others], equal_nan=True)
+    plain, _ = align_frame_depths(rel, _inputs(clip, rel).tracks, clip.visible,
+                                  _inputs(clip, rel).sfm_points, ~clip.dynamic,
+                                  np.linalg.inv(clip.world_from_cam), options.max_align_residual,
+                                  options.correction)
+    np.testing.assert_allclose(aligned[others], plain[others], rtol=1e-6)
+    median = float(np.median(clip.depth))
+    surface = np.concatenate([backproject(clip.depth[t], clip.K, clip.world_from_cam[t],
+                                          ~clip.masks[t])[0] for t in range(clip.num_frames)])
+    assert 0.3 * len(full.static_points) < len(cloud.static_points) < len(full.static_points)
+    assert np.median(cKDTree(surface).query(cloud.static_points)[0]) < 0.01 * median
+    np.testing.assert_array_equal(np.unique(cloud.dynamic_frame),
+                                  np.unique(full.dynamic_frame))
+    assert sum(reported) == clip.num_frames * 3  # the photometric, static and dynamic passes
 
 
 def _result(clip, rel: np.ndarray) -> Result:
