@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sfm.parallel import parallel_map
+
 from .depth_correction import CorrectionOptions
 from .multiview_depth import ConsistencyOptions
 from .photometric_depth import PhotometricOptions
@@ -292,8 +294,8 @@ def fuse_static(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray
 def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.ndarray,
                        K: np.ndarray, world_from_cam: np.ndarray,
                        options: FusionOptions = FusionOptions(),
-                       progress: Progress | None = None, median: float | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       progress: Progress | None = None, median: float | None = None,
+                       workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-grid integration of the static depth: points [M, 3], colours [M, 3] in [0, 1].
 
     Every kept pixel (as in `fuse_static`) is back-projected; each voxel of
@@ -304,6 +306,8 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
     multi-view count decides. Hand-written on numpy because Open3D's voxel_down_sample
     cannot count the frames behind a voxel. Memory: one frame's points at a time plus one
     row per occupied voxel and frame of the current chunk (options.chunk_frames).
+    workers: frames read (depths may be computed on access: `CheckedDepths`) and summed
+    per voxel in this many forked processes (`sfm.parallel`; same result).
     """
     t = depths.shape[0]
     median = median_depth(depths) if median is None else median
@@ -311,24 +315,32 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
         return np.zeros((0, 3)), np.zeros((0, 3))
     voxel = options.voxel_frac * median
     depth_max = options.max_depth_frac * median
+
+    def frame_voxels(i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Frame i's occupied voxels: keys [V, 3] and rows [V, 8] (point sum [3], colour
+        sum [3], points, frames = 1); None when it adds nothing."""
+        frame_depth = depths[i]  # read once: it may be computed on access (CheckedDepths)
+        keep = _fusable(frame_depth, static_masks[i], world_from_cam[i], depth_max, options)
+        if keep is None or not keep.any():
+            return None
+        pts, pix = backproject(frame_depth, K, world_from_cam[i], keep)
+        rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
+        k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64),
+                           np.column_stack([pts, rgb, np.ones(len(pts))]))
+        return k, np.column_stack([v, np.ones(len(k))])  # one frame per voxel
+
     # per occupied voxel: integer key [3], point sum [3], colour sum [3], points, frames;
     # folded into one row per voxel every chunk_frames frames so memory follows the scene's
     # surface, not the clip's length
     rows: list[np.ndarray] = []
     keys: list[np.ndarray] = []
     chunk = options.chunk_frames or t
-    for i in range(t):
+    for i, found in enumerate(parallel_map(frame_voxels, range(t), workers, 2)):
         if progress is not None:
             progress(1)
-        frame_depth = depths[i]  # read once: it may be computed on access (CheckedDepths)
-        keep = _fusable(frame_depth, static_masks[i], world_from_cam[i], depth_max, options)
-        if keep is not None and keep.any():
-            pts, pix = backproject(frame_depth, K, world_from_cam[i], keep)
-            rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
-            values = np.column_stack([pts, rgb, np.ones(len(pts))])
-            k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64), values)
-            keys.append(k)
-            rows.append(np.column_stack([v, np.ones(len(k))]))  # one frame per voxel
+        if found is not None:
+            keys.append(found[0])
+            rows.append(found[1])
         if len(keys) > 1 and ((i + 1) % chunk == 0 or i == t - 1):
             k, v = _voxel_sums(np.concatenate(keys), np.concatenate(rows))
             keys, rows = [k], [v]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -251,7 +252,7 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
                options: FusionOptions | None = None,
                progress: Progress | None = None,
                static_depths: np.ndarray | CheckedDepths | None = None,
-               static_frames: np.ndarray | None = None) -> SceneCloud:
+               static_frames: np.ndarray | None = None, workers: int = 1) -> SceneCloud:
     """Static cloud plus per-frame dynamic points of a reconstructed clip.
 
     frames [T, h, w, 3] uint8 RGB; aligned_depths [T, h, w] (NaN = none); dyn_masks
@@ -260,14 +261,18 @@ def fuse_scene(frames: np.ndarray, aligned_depths: np.ndarray, dyn_masks: np.nda
     aligned_depths (the multi-view check drops movers, whose points come from
     aligned_depths). static_frames [K]: the static part from these frames only
     (static_depths then holds theirs, [K, h, w]). progress(n) after each frame of each
-    pass (2 T in all with dynamic points, else T).
+    pass (2 T in all with dynamic points, else T). workers: processes for the voxel
+    integration (same result).
     """
     options = options or FusionOptions()
     static_depths = aligned_depths if static_depths is None else static_depths
     # NaN depth is skipped per frame inside: no whole-clip masks or copies here (1,000
     # frames of 480x360 take 0.17 GB per bool mask, 0.7 GB per float32 copy)
     median = median_depth(aligned_depths)
-    fuse = fuse_static_points if options.static_method == "voxels" else fuse_static
+    if options.static_method == "voxels":
+        fuse = partial(fuse_static_points, workers=workers)
+    else:
+        fuse = fuse_static
     if static_frames is None:
         static_pts, static_col = fuse(frames, static_depths, ~dyn_masks, K, world_from_cam,
                                       options, progress, median=median)
@@ -386,7 +391,8 @@ def fuse_inputs(inputs: FusionInputs, options: FusionOptions | None = None,
         static_depths = CheckedDepths(static_depths, inputs.K, static_poses,
                                       options.consistency, median)
     cloud = fuse_scene(inputs.frames, aligned, masks, inputs.K, world_from_cam, options,
-                       progress, static_depths=static_depths, static_frames=static_frames)
+                       progress, static_depths=static_depths, static_frames=static_frames,
+                       workers=workers)
     return cloud, aligned, fit
 
 

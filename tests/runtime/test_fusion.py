@@ -161,6 +161,14 @@ def test_voxel_fusion_lies_on_the_surface_and_needs_two_views(clip):
     nothing = fuse_static_points(clip.frames[:1], clip.depth[:1], static[:1], clip.K,
                                  clip.world_from_cam[:1], FusionOptions(min_views=2))[0]
     assert len(nothing) == 0
+    # frames read and summed in two forked workers: the same cloud, in the same order
+    reported = []
+    forked, forked_colors = fuse_static_points(clip.frames, clip.depth, static, clip.K,
+                                               clip.world_from_cam, FusionOptions(min_views=2),
+                                               progress=reported.append, workers=2)
+    np.testing.assert_array_equal(forked, points)
+    np.testing.assert_array_equal(forked_colors, colors)
+    assert sum(reported) == clip.num_frames
 
 
 def test_fusion_options_are_checked():
