@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fuse the aligned depth as it is: no plane sweep against "
                              "neighbour frames (about 0.2-0.4 s a frame less; a less "
                              "accurate cloud)")
+    parser.add_argument("--max-static-frames", type=int, default=0,
+                        help="fuse the static cloud from at most this many evenly spaced "
+                             "frames (0: every frame; on a 1,000-frame clip 300 fuses in "
+                             "half the time, a sparser cloud)")
     parser.add_argument("--threads", type=int, default=None,
                         help="CPU cores to use: onnxruntime threads and worker processes "
                              "(default: all)")
@@ -192,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"--threads must be at least 1, got {args.threads}")
         if args.tracks < 16:
             raise UserError(f"--tracks must be at least 16, got {args.tracks}")
+        if args.max_static_frames < 0:
+            raise UserError(f"--max-static-frames must be >= 0 (0: every frame), got "
+                            f"{args.max_static_frames}")
         if args.resize is not None and args.resize < 64:
             raise UserError(f"--resize must be at least 64 pixels, got {args.resize}")
         depth = args.depth_model or "builtin"
@@ -206,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
             resize_long_side=args.resize,
             **({"static_camera_test": None} if args.no_still_test else {}),
             **({"refine": None} if args.no_refine else {}),
-            **({"fusion": FusionOptions(photometric=None)} if args.fast_fusion else {}))
+            fusion=FusionOptions(max_static_frames=args.max_static_frames,
+                                 **({"photometric": None} if args.fast_fusion else {})))
         if args.demo:
             return _run_demo(args, options)
         if args.input is None:

@@ -38,6 +38,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     (["--demo", "--tracks", "3"], "--tracks"),
     (["--demo", "--intrinsics", "1,2"], "--intrinsics"),
     (["--demo", "--depth-model", "nowhere.onnx"], "no such file"),
+    (["--demo", "--max-static-frames", "-1"], "--max-static-frames"),
 ])
 def test_user_mistakes_give_one_line_and_exit_2(tmp_path, args, message):
     done = subprocess.run([sys.executable, "-m", "runtime.cli", *args], capture_output=True,
@@ -53,3 +54,14 @@ def test_options_reach_the_pipeline():
                                       "epipolar", "--save-depth", "--resize", "640"])
     assert (args.tracker, args.segmentation, args.save_depth, args.resize) == (
         "lk", "epipolar", True, 640)
+
+
+def test_fusion_flags_reach_the_pipeline_options(monkeypatch):
+    import runtime.cli as cli
+
+    seen = []
+    monkeypatch.setattr(cli, "_run_demo", lambda args, options: seen.append(options) or 0)
+    assert cli.main(["--demo", "--max-static-frames", "300", "--fast-fusion"]) == 0
+    assert seen[0].fusion.max_static_frames == 300 and seen[0].fusion.photometric is None
+    assert cli.main(["--demo"]) == 0
+    assert seen[1].fusion.max_static_frames == 0 and seen[1].fusion.photometric is not None
