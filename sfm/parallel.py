@@ -14,6 +14,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import traceback
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -43,8 +44,14 @@ def _mark_worker() -> None:
     _in_worker = True
 
 
-def _run(index: int) -> Any:
-    return _job(_items[index])
+def _run_chunk(start: int, stop: int) -> list[Any]:
+    return [_job(_items[i]) for i in range(start, stop)]
+
+
+#: chunks a map keeps submitted per worker beyond the one the caller waits for: enough to
+#: keep the workers busy, few enough that results a slow caller has not taken yet do not
+#: pile up (a 1,000-frame fusion's per-frame voxel sums, ~9 MB each)
+_CHUNKS_AHEAD = 2
 
 
 def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
@@ -54,7 +61,7 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
     Serial (in this process) when workers <= 1, for a single item, inside a worker, while
     another map runs, or where fork is unavailable. fn may be a closure: the workers
     inherit it by fork, only the results are pickled. Results are yielded as they come, in
-    the order of items.
+    the order of items; at most a few chunks per worker are computed ahead of the caller.
     """
     global _job, _items
     # _job set: another map of this process is running (from another thread)
@@ -64,11 +71,26 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
             yield fn(item)
         return
     _job, _items = fn, items
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(items)),
+    workers = min(workers, len(items))
+    step = max(chunksize, 1)
+    chunks = iter(range(0, len(items), step))
+    pool = ProcessPoolExecutor(max_workers=workers,
                                mp_context=multiprocessing.get_context("fork"),
                                initializer=_mark_worker)
     try:
-        yield from pool.map(_run, range(len(items)), chunksize=max(chunksize, 1))
+        pending: deque = deque()
+
+        def submit() -> None:
+            start = next(chunks, None)
+            if start is not None:
+                pending.append(pool.submit(_run_chunk, start, min(start + step, len(items))))
+
+        for _ in range(workers * (1 + _CHUNKS_AHEAD)):
+            submit()
+        while pending:
+            done = pending.popleft().result()
+            submit()
+            yield from done
     finally:
         # a caller that stops early (an error, a cancelled run) drops the jobs not started
         pool.shutdown(wait=True, cancel_futures=True)

@@ -99,3 +99,20 @@ def test_cancel_stops_a_running_background_job():
     job.cancel()
     assert time.perf_counter() - start < 10
     job.cancel()  # twice is harmless
+
+
+def test_a_slow_caller_is_not_buried_in_results_computed_ahead():
+    import multiprocessing
+
+    started = multiprocessing.get_context("fork").Value("i", 0)
+
+    def job(i: int) -> int:
+        with started.get_lock():
+            started.value += 1
+        return i
+
+    results = parallel_map(job, list(range(40)), workers=2)
+    assert next(results) == 0
+    time.sleep(0.5)  # the workers would finish all 40 meanwhile if every job were queued
+    assert started.value <= 1 + 2 * 3  # the chunk taken and three per worker ahead
+    assert list(results) == list(range(1, 40))
