@@ -317,75 +317,83 @@ def fuse_static_points(frames: np.ndarray, depths: np.ndarray, static_masks: np.
     depth_max = options.max_depth_frac * median
 
     def frame_voxels(i: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Frame i's occupied voxels: keys [V, 3] and rows [V, 8] (point sum [3], colour
-        sum [3], points, frames = 1); None when it adds nothing."""
+        """Frame i's occupied voxels: packed keys [V] and rows [V, 8] (point sum [3],
+        colour sum [3], points, frames = 1); None when it adds nothing."""
         frame_depth = depths[i]  # read once: it may be computed on access (CheckedDepths)
         keep = _fusable(frame_depth, static_masks[i], world_from_cam[i], depth_max, options)
         if keep is None or not keep.any():
             return None
         pts, pix = backproject(frame_depth, K, world_from_cam[i], keep)
         rgb = frames[i][pix[:, 1], pix[:, 0]].astype(np.float64) / 255.0
-        k, v = _voxel_sums(np.floor(pts / voxel).astype(np.int64),
-                           np.column_stack([pts, rgb, np.ones(len(pts))]))
+        ids, packable = _pack_keys(np.floor(pts / voxel).astype(np.int64))
+        if not packable.all():  # a million voxels from the origin: a stray, not a surface
+            pts, rgb, ids = pts[packable], rgb[packable], ids[packable]
+        if not len(ids):
+            return None
+        k, v = _id_sums(ids, np.column_stack([pts, rgb, np.ones(len(pts))]))
         return k, np.column_stack([v, np.ones(len(k))])  # one frame per voxel
 
-    # per occupied voxel: integer key [3], point sum [3], colour sum [3], points, frames;
-    # folded into one row per voxel every chunk_frames frames so memory follows the scene's
-    # surface, not the clip's length
-    rows: list[np.ndarray] = []
-    keys: list[np.ndarray] = []
+    # per occupied voxel: packed key, point sum [3], colour sum [3], points, frames; folded
+    # into one row per voxel every chunk_frames frames so memory follows the scene's
+    # surface, not the clip's length. The voxels are split into _VOXEL_PARTS tables by key
+    # so that a fold's temporaries (sort, inverse, the new table beside the old) are those
+    # of one part: on a 1,000-frame clip with 4 M surface voxels the single table's folds
+    # took 2.5 GB. Within a part the rows keep their order, so every sum is the same.
+    parts = _VOXEL_PARTS
+    rows: list[list[np.ndarray]] = [[] for _ in range(parts)]
+    keys: list[list[np.ndarray]] = [[] for _ in range(parts)]
     chunk = options.chunk_frames or t
     for i, found in enumerate(parallel_map(frame_voxels, range(t), workers, 2)):
         if progress is not None:
             progress(1)
         if found is not None:
-            keys.append(found[0])
-            rows.append(found[1])
-        if len(keys) > 1 and ((i + 1) % chunk == 0 or i == t - 1):
-            k, v = _voxel_sums(np.concatenate(keys), np.concatenate(rows))
-            keys, rows = [k], [v]
-    if not keys:
+            part_of = found[0] % parts
+            for p in range(parts):
+                here = part_of == p
+                keys[p].append(found[0][here])
+                rows[p].append(found[1][here])
+        if (i + 1) % chunk == 0 or i == t - 1:
+            for p in range(parts):
+                if len(keys[p]) > 1:
+                    k, v = _id_sums(np.concatenate(keys[p]), np.concatenate(rows[p]))
+                    keys[p], rows[p] = [k], [v]
+    if not any(keys):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    v = rows[0]
+    # one table in key order, as a single table's folds would leave it
+    k = np.concatenate([part[0] for part in keys if part])
+    v = np.concatenate([part[0] for part in rows if part])[np.argsort(k, kind="stable")]
     ok = v[:, 7] >= options.min_views
     count = v[ok, 6:7]
     return v[ok, 0:3] / count, np.clip(v[ok, 3:6] / count, 0.0, 1.0)
 
 
-def _voxel_sums(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of values [M, C] summed per distinct integer key [M, 3]: (keys [V, 3], sums
+#: voxel tables of `fuse_static_points` (by packed key modulo this)
+_VOXEL_PARTS = 4
+
+
+def _id_sums(ids: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of values [M, C] summed per distinct integer id [M]: (ids [V] ascending, sums
     [V, C])."""
-    packed = _pack_keys(keys)
-    if packed is None:
-        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
-    else:
-        packed_unique, inverse = np.unique(packed, return_inverse=True)
-        unique = _unpack_keys(packed_unique)
+    unique, inverse = np.unique(ids, return_inverse=True)
     inverse = inverse.reshape(-1)
-    sums = np.stack([np.bincount(inverse, values[:, j], minlength=len(unique))
-                     for j in range(values.shape[1])], axis=1)
+    sums = np.empty((len(unique), values.shape[1]))
+    for j in range(values.shape[1]):
+        sums[:, j] = np.bincount(inverse, values[:, j], minlength=len(unique))
     return unique, sums
 
 
 _KEY_BITS = 21  # per axis: +-1,048,576 voxels, far beyond any clip's extent
 
 
-def _pack_keys(keys: np.ndarray) -> np.ndarray | None:
-    """Integer keys [M, 3] as one int64 each [M], None when one is out of range: sorting
-    one int64 is ~10x faster than np.unique(axis=0)'s row sort."""
+def _pack_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integer keys [M, 3] as one non-negative int64 each [M] (sorting one int64 is ~10x
+    faster than np.unique(axis=0)'s row sort), and [M] bool: within the packable range
+    (the others' packed values are meaningless)."""
     half = 1 << (_KEY_BITS - 1)
-    if len(keys) and (keys.min() < -half or keys.max() >= half):
-        return None
-    shifted = keys + half
-    return (shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2]
-
-
-def _unpack_keys(packed: np.ndarray) -> np.ndarray:
-    """Inverse of `_pack_keys`: keys [M, 3] int64."""
-    mask = (1 << _KEY_BITS) - 1
-    half = 1 << (_KEY_BITS - 1)
-    return np.column_stack([(packed >> (2 * _KEY_BITS)) & mask, (packed >> _KEY_BITS) & mask,
-                            packed & mask]) - half
+    packable = np.all((keys >= -half) & (keys < half), axis=1)
+    shifted = np.where(packable[:, None], keys + half, 0)
+    packed = (shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2]
+    return packed, packable
 
 
 def clean_cloud(points: np.ndarray, colors: np.ndarray, voxel: float,

@@ -9,7 +9,8 @@ from scipy.spatial import cKDTree
 import synth
 from runtime.fusion import (
     FusionOptions,
-    _voxel_sums,  # the grouping behind fuse_static_points
+    _id_sums,  # the grouping behind fuse_static_points
+    _pack_keys,
     align_depth_scale_shift,
     backproject,
     clean_cloud,
@@ -184,21 +185,38 @@ def test_fusion_options_are_checked():
         FusionOptions(chunk_frames=-1)
 
 
-def test_voxel_sums_group_rows_by_key_packed_or_not():
+def test_voxel_ids_pack_in_range_keys_and_sum_rows_per_key():
     rng = np.random.default_rng(3)
     keys = rng.integers(-5, 5, size=(2000, 3))
     values = rng.normal(size=(2000, 2))
-    unique, sums = _voxel_sums(keys, values)
-    assert len(unique) == len(np.unique(keys, axis=0))
+    ids, packable = _pack_keys(keys)
+    assert packable.all() and (ids >= 0).all()
+    assert len(np.unique(ids)) == len(np.unique(keys, axis=0))  # one id per key
+    unique, sums = _id_sums(ids, values)
+    assert np.all(np.diff(unique) > 0)
     for row in (0, 17, len(unique) - 1):
-        rows = np.all(keys == unique[row], axis=1)
-        np.testing.assert_allclose(sums[row], values[rows].sum(axis=0))
+        np.testing.assert_allclose(sums[row], values[ids == unique[row]].sum(axis=0))
     far = keys.copy()
-    far[0] = (1 << 30, 0, 0)  # beyond the packed range: the row sort takes over
-    far_unique, far_sums = _voxel_sums(far, values)
-    assert far_unique[-1].tolist() == [1 << 30, 0, 0]
-    np.testing.assert_allclose(far_sums[-1], values[0])
-    np.testing.assert_allclose(far_sums.sum(axis=0), values.sum(axis=0))
+    far[0] = (1 << 30, 0, 0)  # beyond the packed range: flagged
+    assert _pack_keys(far)[1].tolist() == [False] + [True] * 1999
+
+
+def test_the_voxel_tables_split_by_key_give_the_single_tables_cloud(clip, monkeypatch):
+    import runtime.fusion as fusion
+
+    static = ~clip.masks
+    depth = clip.depth.copy()
+    depth[2] *= 1.05  # frames that disagree a little: voxels with 1, 2 and more views
+    depth[5, :, :20] *= 1e9  # strays a million voxels away: left out, not an error
+    options = FusionOptions(min_views=2, chunk_frames=3, max_depth_frac=1e12)
+    split = fuse_static_points(clip.frames, depth, static, clip.K, clip.world_from_cam,
+                               options)
+    monkeypatch.setattr(fusion, "_VOXEL_PARTS", 1)
+    single = fuse_static_points(clip.frames, depth, static, clip.K, clip.world_from_cam,
+                                options)
+    for a, b in zip(split, single, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(split[0]) > 2000
 
 
 def test_open3d_imported_without_open3d_ml_which_still_loads_on_request():
