@@ -39,12 +39,6 @@ class CorrectionOptions:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
-#: floats in the full-size slices of one chunk of bins (16 MB; 2 per bin and pixel)
-_SLICE_ENTRIES = 4_000_000
-#: bins in one OpenCV call (OpenCV's Python binding takes images of up to 128 channels)
-_MAX_BINS = 64
-
-
 def sample_nearest(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """image [h, w] at pixels xy [M, 2] (nearest pixel; NaN off the image or where xy is not
     finite)."""
@@ -91,56 +85,38 @@ def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
     b0 = np.minimum(np.floor(pos).astype(np.int64), num_bins - 2)
     frac = pos - b0
     xc, yc = np.round(xi / cell).astype(np.int64), np.round(yi / cell).astype(np.int64)
-    # the grid as an image of 2 * num_bins channels (bin b: numerator in channel 2b,
-    # weight in 2b + 1), so that one OpenCV call blurs or slices many bins
-    grid = np.zeros((hc, wc, num_bins, 2), np.float32)
-    flat = grid.reshape(-1, 2)
+    num = np.zeros((num_bins, hc, wc), np.float32)
+    den = np.zeros((num_bins, hc, wc), np.float32)
     for b, wb in ((b0, 1.0 - frac), (b0 + 1, frac)):
-        cells = (yc * wc + xc) * num_bins + b
-        # bincount, not np.add.at (several times slower)
-        flat[:, 0] += np.bincount(cells, wb * log_ratio, flat.shape[0]).astype(np.float32)
-        flat[:, 1] += np.bincount(cells, wb, flat.shape[0]).astype(np.float32)
+        np.add.at(num, (b, yc, xc), wb * log_ratio)
+        np.add.at(den, (b, yc, xc), wb)
     # the kernel's peak value, so that prior_points is in units of "points right here"
     peak = 1.0 / (2 * np.pi * sigma_c ** 2)
     ksize = int(2 * np.ceil(3 * sigma_c) + 1)
-    for lo_bin in range(0, num_bins, _MAX_BINS):
-        part = grid[:, :, lo_bin:lo_bin + _MAX_BINS]
-        part[:] = cv2.GaussianBlur(np.ascontiguousarray(part).reshape(hc, wc, -1),
-                                   (ksize, ksize), sigma_c, borderType=cv2.BORDER_CONSTANT
-                                   ).reshape(part.shape)
-    # Gaussian of one bin along log depth (bins are depth_sigma apart)
-    padded = np.pad(grid, ((0, 0), (0, 0), (1, 1), (0, 0)))
-    grid = 0.25 * padded[:, :, :-2] + 0.5 * padded[:, :, 1:-1] + 0.25 * padded[:, :, 2:]
-    # slice: linear in the image (remap at x / cell, y / cell), linear between two bins;
-    # bins remapped a chunk at a time (with the next bin), so that the full-size slices
-    # stay small however deep the scene (one chunk of up to 27 bins at 320x240)
-    pixels = np.flatnonzero(valid)
-    pix = np.clip((logd.ravel()[pixels] - lo) / depth_sigma, 0, num_bins - 1)
+    for grid in (num, den):
+        for b in range(num_bins):
+            grid[b] = cv2.GaussianBlur(grid[b], (ksize, ksize), sigma_c,
+                                       borderType=cv2.BORDER_CONSTANT)
+        # Gaussian of one bin along log depth (bins are depth_sigma apart)
+        padded = np.pad(grid, ((1, 1), (0, 0), (0, 0)))
+        grid[:] = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
+    # slice: linear in the image (remap at x / cell, y / cell), linear between two bins
+    pix = np.clip((logd - lo) / depth_sigma, 0, num_bins - 1)
     p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
-    pf = (pix - p0).astype(np.float32)[:, None]
+    pf = (pix - p0).astype(np.float32)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     map_x, map_y = xs / cell, ys / cell
-    at = np.empty((pixels.size, 2), np.float32)
-    chunk = min(max(_SLICE_ENTRIES // (2 * h * w), 1), _MAX_BINS - 1)
-    for lo_bin in range(0, num_bins - 1, chunk):
-        bins = min(chunk + 1, num_bins - lo_bin)
-        if bins == num_bins:  # one chunk: every pixel (no selection to pay for)
-            here = slice(None)
-        else:
-            here = np.flatnonzero((p0 >= lo_bin) & (p0 < lo_bin + bins - 1))
-        part = np.ascontiguousarray(grid[:, :, lo_bin:lo_bin + bins]).reshape(hc, wc, -1)
-        # each bin's (numerator, weight) pair as one 8-byte item: a 1-D gather is several
-        # times faster than fancy-indexing rows of two floats
-        sliced = cv2.remap(part, map_x, map_y, cv2.INTER_LINEAR).reshape(-1).view(np.int64)
-        lower = pixels[here] * bins + (p0[here] - lo_bin)
-        below = sliced[lower].view(np.float32).reshape(-1, 2)
-        above = sliced[lower + 1].view(np.float32).reshape(-1, 2)
-        t = pf[here]
-        at[here] = (1 - t) * below + t * above
+    num_s = np.zeros((h, w), np.float32)
+    den_s = np.zeros((h, w), np.float32)
+    for b in np.unique(np.concatenate([p0[valid], p0[valid] + 1])):
+        weight = np.where(p0 == b, 1 - pf, 0) + np.where(p0 + 1 == b, pf, 0)
+        num_s += weight * cv2.remap(num[b], map_x, map_y, cv2.INTER_LINEAR)
+        den_s += weight * cv2.remap(den[b], map_x, map_y, cv2.INTER_LINEAR)
     prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
-    confidence = np.zeros((h, w))
-    out.ravel()[pixels] = at[:, 0] / (at[:, 1] + prior)
-    confidence.ravel()[pixels] = at[:, 1] / (at[:, 1] + prior)
+    out[:] = num_s / (den_s + prior)
+    confidence = np.asarray(den_s / (den_s + prior), np.float64)
+    out[~valid] = 0.0
+    confidence[~valid] = 0.0
     return out, confidence
 
 

@@ -79,23 +79,3 @@ def test_the_field_is_the_weighted_mean_where_evidence_is_dense():
     _, dense = correct_depth_with_confidence(depth, xy, np.full(len(xy), 1.1))
     _, lone = correct_depth_with_confidence(depth, xy[:1], np.full(1, 1.1))
     assert dense[24, 24] > 0.95 > lone[1, 1] > lone[40, 40]
-
-
-def test_a_deep_scene_sliced_in_chunks_of_bins_gives_the_one_chunk_field(monkeypatch):
-    # depth over 12 decades: 277 bins, beyond one OpenCV call's 512 channels for the blur;
-    # the slices then come one chunk of bins at a time
-    import runtime.depth_correction as dc
-
-    h, w = 40, 56
-    rng = np.random.default_rng(3)
-    depth = np.exp(rng.uniform(0.0, np.log(1e12), (h, w)))
-    depth[5, 7] = np.nan
-    xy = rng.uniform([0, 0], [w - 1, h - 1], (120, 2))
-    log_ratio = rng.normal(0.0, 0.1, 120)
-    whole = correction_field(depth, xy, log_ratio, 6.0, 0.1, 0.2)
-    monkeypatch.setattr(dc, "_SLICE_ENTRIES", 2 * h * w * 10)  # 10 bins a chunk
-    chunked = correction_field(depth, xy, log_ratio, 6.0, 0.1, 0.2)
-    for a, b in zip(whole, chunked, strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert whole[0][5, 7] == 0.0 and whole[1][5, 7] == 0.0
-    assert np.abs(whole[0]).max() > 0.01  # the samples do correct something
