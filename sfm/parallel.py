@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -104,6 +105,9 @@ def can_fork() -> bool:
 
 def _run_in_child(fn: Callable[[], Any], conn) -> None:
     _mark_worker()
+    # a SIGTERM handler inherited from the parent (a training loop's checkpoint-and-stop)
+    # would only set a flag: `cancel` must stop this process
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         outcome = ("ok", fn())
     except BaseException as err:  # noqa: BLE001 -- handed to the parent, raised there
@@ -163,7 +167,12 @@ class BackgroundJob:
 
     def cancel(self) -> None:
         """Stop the child, if there is one and it is still running."""
-        if self._process is not None and self._process.is_alive():
+        if self._process is None:
+            return
+        self._conn.close()  # a child blocked sending its result gets a broken pipe
+        if self._process.is_alive():
             self._process.terminate()
-            self._process.join()
-            self._conn.close()
+            self._process.join(timeout=10)
+            if self._process.is_alive():  # SIGTERM caught or ignored after all
+                self._process.kill()
+                self._process.join()

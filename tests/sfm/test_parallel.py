@@ -116,3 +116,20 @@ def test_a_slow_caller_is_not_buried_in_results_computed_ahead():
     time.sleep(0.5)  # the workers would finish all 40 meanwhile if every job were queued
     assert started.value <= 1 + 2 * 3  # the chunk taken and three per worker ahead
     assert list(results) == list(range(1, 40))
+
+
+def test_cancel_stops_a_child_blocked_on_a_big_result_despite_a_sigterm_handler():
+    import signal
+
+    # a handler that only sets a flag (as the training loops install) is not inherited
+    # into the child's way, and a child blocked sending a result larger than the pipe's
+    # buffer is not waited for
+    previous = signal.signal(signal.SIGTERM, lambda *a: None)
+    try:
+        job = BackgroundJob(lambda: np.zeros(10_000_000))
+        time.sleep(1.0)  # the child is blocked writing 80 MB into the pipe by now
+        start = time.perf_counter()
+        job.cancel()
+        assert time.perf_counter() - start < 10
+    finally:
+        signal.signal(signal.SIGTERM, previous)
