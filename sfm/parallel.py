@@ -172,7 +172,7 @@ class BackgroundJob:
         self._conn.close()  # a child blocked sending its result gets a broken pipe
         if self._process.is_alive():
             self._process.terminate()
-            self._process.join(timeout=10)
+            self._process.join(timeout=2)
             if self._process.is_alive():  # SIGTERM caught or ignored after all
                 self._process.kill()
                 self._process.join()
