@@ -66,8 +66,7 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
     """
     global _job, _items
     # _job set: another map of this process is running (from another thread)
-    if (workers <= 1 or len(items) <= 1 or _in_worker or _job is not None
-            or "fork" not in multiprocessing.get_all_start_methods()):
+    if workers <= 1 or len(items) <= 1 or _job is not None or not can_fork():
         for item in items:
             yield fn(item)
         return
