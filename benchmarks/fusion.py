@@ -424,6 +424,11 @@ def main(argv: list[str] | None = None) -> int:
                         default=PhotometricOptions.prior_check_parallax,
                         help="plane sweep: parallax of the matches that measure the prior's "
                              "error (0: off)")
+    parser.add_argument("--propagate-sigma", type=float,
+                        default=PhotometricOptions.propagate_sigma,
+                        help="the sweep's reliable matches correct unmatched pixels too, "
+                             "spread with a Gaussian of this fraction of the long side "
+                             "(0: off)")
     parser.add_argument("--consistency", default=None,
                         help="multi-view depth check before static fusion: "
                              "'off' or REL_TOL,MIN_AGREEING[,avg][,median] (median: of the "
@@ -468,7 +473,8 @@ def main(argv: list[str] | None = None) -> int:
                                 else PhotometricOptions(
                                     **({} if args.offsets is None else {"offsets": tuple(
                                         int(v) for v in args.offsets.split(","))}),
-                                    prior_check_parallax=args.prior_check_parallax),
+                                    prior_check_parallax=args.prior_check_parallax,
+                                    propagate_sigma=args.propagate_sigma),
                                 static_method=args.static_method, min_views=args.min_views,
                                 max_static_frames=args.max_static_frames,
                                 consistency=consistency_option(args.consistency,

@@ -28,12 +28,13 @@ import numpy as np
 
 from sfm.parallel import parallel_map
 
-from .depth_correction import sample_nearest
+from .depth_correction import CorrectionOptions, correction_field, sample_nearest
 
 MIN_ERROR_POINTS = 8  # matched SfM points a frame needs to measure its match error
 
 __all__ = ["PhotometricOptions", "refine_depth_photometric", "neighbour_frames",
-           "plane_sweep_frame", "measured_prior_sigma", "posed_depth_frames", "pixel_rays"]
+           "plane_sweep_frame", "measured_prior_sigma", "posed_depth_frames", "pixel_rays",
+           "propagated_correction"]
 
 MIN_CHECK_PIXELS = 50  # high-parallax matches a frame needs to measure its prior's error
 
@@ -59,6 +60,12 @@ class PhotometricOptions:
     coarse_scale: float = 0.5  # the coarse search on frames resized by this (1: full size)
     prior_check_parallax: float = 4.0  # matches with at least this parallax measure the
     #   prior's error over the whole frame (`measured_prior_sigma`); 0: trust prior_sigma
+    propagate_sigma: float = 0.0  # the matches with prior_check_parallax correct the
+    #   prior where nothing matched too: their log ratio to it spread by an edge-aware
+    #   normalised convolution (`depth_correction.correction_field`) with a Gaussian of
+    #   this fraction of the image's long side; 0: unmatched pixels keep the prior
+    propagate_step_px: int = 4  # the matches sampled on a grid of this step
+    propagate_prior: float = 1.0  # weight of "no correction", in samples at the peak
 
     def __post_init__(self) -> None:
         if not self.offsets or 0 in self.offsets:
@@ -73,6 +80,10 @@ class PhotometricOptions:
         if self.prior_check_parallax < 0:
             raise ValueError(f"prior_check_parallax must be >= 0, got "
                              f"{self.prior_check_parallax}")
+        if self.propagate_sigma < 0 or self.propagate_step_px < 1 or not (
+                self.propagate_prior > 0):
+            raise ValueError("propagate_sigma must be >= 0, propagate_step_px >= 1 and "
+                             "propagate_prior > 0")
         if not 0 < self.coarse_scale <= 1:
             raise ValueError(f"coarse_scale must be in (0, 1], got {self.coarse_scale}")
 
@@ -330,6 +341,28 @@ class _GreyWindow:
         return self.cache[n]
 
 
+def propagated_correction(depth: np.ndarray, correction: np.ndarray, reliable: np.ndarray,
+                          options: PhotometricOptions) -> np.ndarray:
+    """The log-depth correction [h, w] of depth [h, w] known at the reliable [h, w] pixels
+    (correction [h, w], read there only), spread over the frame (0 where none is near).
+
+    A network's depth errors are mostly smooth (a wall's slant, an object's offset), so the
+    matches on a surface's textured parts also say how far off its untextured parts are;
+    the edge-aware bins keep a foreground's correction off the background behind it."""
+    h, w = depth.shape
+    on_grid = np.zeros_like(reliable)
+    step = options.propagate_step_px
+    on_grid[step // 2::step, step // 2::step] = True
+    ys, xs = np.nonzero(reliable & on_grid)
+    if len(xs) < MIN_CHECK_PIXELS:
+        return np.zeros((h, w))
+    field, _ = correction_field(depth, np.column_stack([xs, ys]).astype(np.float64),
+                                correction[ys, xs],
+                                options.propagate_sigma * max(h, w),
+                                CorrectionOptions.depth_sigma, options.propagate_prior)
+    return field
+
+
 def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarray,
                              world_from_cam: np.ndarray, dynamic_masks: np.ndarray,
                              options: PhotometricOptions | None = None,
@@ -402,8 +435,18 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
                     sigma_p = np.maximum(sigma_p, measured)
             w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
         blended = np.array(depths[t], np.float32, copy=True)
-        blended[take] = np.exp((1 - w_match) * np.log(blended[take].astype(np.float64))
-                               + w_match * np.log(refined[take]))
+        prior_log = np.log(blended[take].astype(np.float64))
+        blended[take] = np.exp((1 - w_match) * prior_log + w_match * np.log(refined[take]))
+        if options.propagate_sigma > 0:
+            # spread what the blend did at the precise matches to the unmatched pixels: as
+            # far as the prior's own uncertainty let the matches move it (an accurate prior
+            # stays; `propagated_correction`)
+            correction = np.zeros(take.shape)
+            correction[take] = w_match * (np.log(refined[take]) - prior_log)
+            reliable = take & (parallax >= options.prior_check_parallax)
+            fill = ~take & ~dynamic_masks[t] & np.isfinite(blended)
+            field = propagated_correction(depths[t], correction, reliable, options)
+            blended[fill] *= np.exp(field[fill]).astype(np.float32)
         return blended, float(np.mean(w_match))
 
     weight = np.zeros(T)

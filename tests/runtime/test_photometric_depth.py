@@ -11,20 +11,25 @@ from runtime.photometric_depth import (
     PhotometricOptions,
     measured_prior_sigma,
     neighbour_frames,
+    propagated_correction,
     refine_depth_photometric,
 )
 
 H, W, F, Z = 60, 80, 70.0, 5.0
 
 
-def _scene(num_frames: int = 5, baseline: float = 0.6, textured: bool = True):
-    """Frames [T, H, W, 3] of a fronto-parallel plane at z = Z, cameras stepping along x;
-    K [3, 3]; world_from_cam [T, 4, 4]."""
+def _scene(num_frames: int = 5, baseline: float = 0.6, textured: bool = True,
+           flat_right: bool = False):
+    """Frames [T, H, W, 3] of a fronto-parallel plane at z = Z, cameras stepping along x
+    (flat_right: the plane untextured from world x = 0.4 on); K [3, 3]; world_from_cam
+    [T, 4, 4]."""
     rng = np.random.default_rng(0)
     # blurred to about 1.4 image pixels: a sharper texture aliases at this sampling
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (400, 400)).astype(np.float32), (0, 0), 4.0)
     if not textured:
         texture[:] = 128.0
+    if flat_right:
+        texture[:, 216:] = 128.0
     K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
     frames, poses = [], []
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
@@ -153,6 +158,43 @@ def test_a_prior_that_claims_too_much_is_caught_by_the_matches():
     assert np.median(np.abs(out[2, 8:-8, 8:-8] / Z - 1)) > 0.05
 
 
+def test_matches_correct_the_untextured_part_of_their_surface_when_propagated():
+    frames, K, poses = _scene(flat_right=True)
+    prior = np.full((5, H, W), Z * 1.15, np.float32)
+    masks = np.zeros((5, H, W), bool)
+    masks[2, :, -6:] = True  # a mover's pixels: left alone either way
+    flat = np.s_[2, 8:-8, W // 2 + 12:-6]  # frame 2's untextured pixels, nearer the matches
+    kept, _ = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    np.testing.assert_array_equal(kept[flat], prior[flat])  # nothing matched there
+    spread = replace(OPTIONS, prior_check_parallax=4.0, propagate_sigma=0.2)
+    out, _ = refine_depth_photometric(frames, prior, K, poses, masks, spread)
+    assert np.median(np.abs(out[flat] / Z - 1)) < 0.03
+    np.testing.assert_array_equal(out[2, :, -6:], prior[2, :, -6:])
+    matched = np.isfinite(kept) & (kept != prior)
+    np.testing.assert_array_equal(out[matched], kept[matched])  # blended as without
+    # a prior that knows it is exact is not moved by the matches, nor beyond them
+    exact = np.full((5, H, W), Z, np.float32)
+    held, _ = refine_depth_photometric(frames, exact, K, poses, masks, spread,
+                                       prior_sigma=lambda t: np.full((H, W), 1e-4))
+    assert np.abs(held[flat] / Z - 1).max() < 1e-3
+
+
+def test_propagated_correction_stays_on_its_side_of_a_depth_edge_and_fades():
+    depth = np.full((H, W), 2.0)
+    depth[:, W // 2:] = 8.0  # a foreground on the left, the background on the right
+    correction = np.full((H, W), np.log(1.2))
+    reliable = np.zeros((H, W), bool)
+    reliable[:, 10:W // 2 - 4] = True  # only the foreground matched, 20 % nearer truth
+    options = PhotometricOptions(propagate_sigma=0.1)
+    field = propagated_correction(depth, correction, reliable, options)
+    # (shrunk a little towards no correction by the prior weight)
+    assert np.abs(field[:, 12:W // 2 - 6] / np.log(1.2) - 1).max() < 0.15
+    assert np.abs(field[:, W // 2 + 2:]).max() < 0.01  # the background is not moved
+    assert np.abs(field[:, 0]).max() < np.log(1.2)  # fading beyond the matches
+    none = propagated_correction(depth, correction, np.zeros((H, W), bool), options)
+    np.testing.assert_array_equal(none, 0.0)
+
+
 def test_measured_prior_sigma_takes_the_match_error_out():
     rng = np.random.default_rng(0)
     n = 200_000
@@ -181,3 +223,5 @@ def test_neighbours_and_bad_input():
         PhotometricOptions(coarse_scale=0.0)
     with pytest.raises(ValueError, match="prior_check_parallax"):
         PhotometricOptions(prior_check_parallax=-1.0)
+    with pytest.raises(ValueError, match="propagate"):
+        PhotometricOptions(propagate_sigma=-0.1)
