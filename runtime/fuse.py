@@ -111,6 +111,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-photometric", action="store_true",
                    help="no plane-sweep refinement of the aligned depth against "
                         "neighbour frames (faster, less accurate)")
+    p.add_argument("--propagate-sigma", type=float,
+                   default=PhotometricOptions.propagate_sigma,
+                   help="where the sweep's precise matches find the network's depth clearly "
+                        "off, correct it on their whole surface, spread this fraction of "
+                        "the image's long side (0: only the matched pixels)")
     p.add_argument("--consistency-tol", type=float,
                    default=d.consistency.rel_tol if d.consistency else 0.0,
                    help="fuse only static depth that neighbour frames' depth confirms to "
@@ -156,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                                     sigma_spacings=args.correction_sigma)
                                     if args.correction_sigma != 0 else None),
                                 photometric=None if args.no_photometric
-                                else PhotometricOptions(),
+                                else PhotometricOptions(propagate_sigma=args.propagate_sigma),
                                 consistency=(ConsistencyOptions(
                                     rel_tol=args.consistency_tol,
                                     min_agreeing=args.consistency_views)

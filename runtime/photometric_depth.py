@@ -60,10 +60,13 @@ class PhotometricOptions:
     coarse_scale: float = 0.5  # the coarse search on frames resized by this (1: full size)
     prior_check_parallax: float = 4.0  # matches with at least this parallax measure the
     #   prior's error over the whole frame (`measured_prior_sigma`); 0: trust prior_sigma
-    propagate_sigma: float = 0.0  # the matches with prior_check_parallax correct the
-    #   prior where nothing matched too: their log ratio to it spread by an edge-aware
-    #   normalised convolution (`depth_correction.correction_field`) with a Gaussian of
-    #   this fraction of the image's long side; 0: unmatched pixels keep the prior
+    propagate_sigma: float = 0.02  # where those matches find the prior clearly worse than
+    #   themselves (or no prior_sigma is given), their log ratio to it, spread by an
+    #   edge-aware normalised convolution (`depth_correction.correction_field`) with a
+    #   Gaussian of this fraction of the image's long side, corrects the prior before the
+    #   blend, unmatched pixels included; 0: off (8 generated clips, built-in depth:
+    #   accuracy 1.20 -> 1.06 %, completeness 61.7 -> 62.8 %; a GT-like depth unchanged;
+    #   0.05 helps a room, hurts a few-mover clip; docs/benchmarks.md, twentieth session)
     propagate_step_px: int = 4  # the matches sampled on a grid of this step
     propagate_prior: float = 1.0  # weight of "no correction", in samples at the peak
 
@@ -419,6 +422,7 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
         if points is not None and len(points[t][1]):
             match_px = _match_px(refined, take, parallax, *points[t], default=options.match_px)
         w_match = np.ones(int(take.sum()))
+        prior_worse = prior_sigma is None  # than the matches, as they measured it
         if prior_sigma is not None:
             sigma_p = prior_sigma(t)[take]
             sigma_m = match_px / np.maximum(parallax[take], 1e-6)
@@ -433,20 +437,20 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
                                                 sigma_m[check])
                 if np.isfinite(measured):
                     sigma_p = np.maximum(sigma_p, measured)
+                    prior_worse = True
             w_match = sigma_p ** 2 / (sigma_p ** 2 + sigma_m ** 2 + 1e-12)
         blended = np.array(depths[t], np.float32, copy=True)
-        prior_log = np.log(blended[take].astype(np.float64))
-        blended[take] = np.exp((1 - w_match) * prior_log + w_match * np.log(refined[take]))
-        if options.propagate_sigma > 0:
-            # spread what the blend did at the precise matches to the unmatched pixels: as
-            # far as the prior's own uncertainty let the matches move it (an accurate prior
-            # stays; `propagated_correction`)
-            correction = np.zeros(take.shape)
-            correction[take] = w_match * (np.log(refined[take]) - prior_log)
+        if options.propagate_sigma > 0 and prior_worse:
+            # a prior the matches found clearly worse than themselves is corrected by them
+            # everywhere on their surfaces before the blend (`propagated_correction`)
+            ratio = np.zeros(take.shape)
+            ratio[take] = np.log(refined[take] / blended[take])
             reliable = take & (parallax >= options.prior_check_parallax)
-            fill = ~take & ~dynamic_masks[t] & np.isfinite(blended)
-            field = propagated_correction(depths[t], correction, reliable, options)
-            blended[fill] *= np.exp(field[fill]).astype(np.float32)
+            static = ~dynamic_masks[t] & np.isfinite(blended)
+            field = propagated_correction(depths[t], ratio, reliable, options)
+            blended[static] *= np.exp(field[static]).astype(np.float32)
+        blended[take] = np.exp((1 - w_match) * np.log(blended[take].astype(np.float64))
+                               + w_match * np.log(refined[take]))
         return blended, float(np.mean(w_match))
 
     weight = np.zeros(T)

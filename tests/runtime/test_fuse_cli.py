@@ -62,6 +62,10 @@ def test_refuse_rewrites_the_clouds(saved_run, capsys):
                  "--consistency-views", "3"]) == 0
     strict = len(read_ply(saved_run / "points.ply")["positions"])
     assert strict < unchecked
+    # the sweep's matches kept to the matched pixels; a bad value is one clear line
+    assert main([str(saved_run), "-q", "--no-dynamic", "--propagate-sigma", "0"]) == 0
+    assert main([str(saved_run), "-q", "--propagate-sigma", "-1"]) == 2
+    assert "propagate_sigma" in capsys.readouterr().err
     # and the TSDF is still there
     assert main([str(saved_run), "-q", "--no-dynamic", "--static-method", "tsdf",
                  "--no-photometric"]) == 0

@@ -164,7 +164,8 @@ def test_matches_correct_the_untextured_part_of_their_surface_when_propagated():
     masks = np.zeros((5, H, W), bool)
     masks[2, :, -6:] = True  # a mover's pixels: left alone either way
     flat = np.s_[2, 8:-8, W // 2 + 12:-6]  # frame 2's untextured pixels, nearer the matches
-    kept, _ = refine_depth_photometric(frames, prior, K, poses, masks, OPTIONS)
+    kept, _ = refine_depth_photometric(frames, prior, K, poses, masks,
+                                       replace(OPTIONS, propagate_sigma=0.0))
     np.testing.assert_array_equal(kept[flat], prior[flat])  # nothing matched there
     spread = replace(OPTIONS, prior_check_parallax=4.0, propagate_sigma=0.2)
     out, _ = refine_depth_photometric(frames, prior, K, poses, masks, spread)
