@@ -8,8 +8,10 @@ matching window is kept): for every hypothesis the frame is warped into a few ne
 frames and compared by zero-mean normalised cross-correlation over a small window; the
 best factor (with a parabola through its neighbours for sub-step precision) is blended
 with the aligned depth where the match is confident, each weighted by its uncertainty
-(see `refine_depth_photometric`); elsewhere the aligned depth stays. Dynamic pixels are
-left alone (the neighbours see the mover elsewhere).
+(see `refine_depth_photometric`). Where the precise matches find the aligned depth clearly
+worse than themselves, their ratio to it is first spread over the surfaces they lie on
+(`propagated_correction`: the network's errors are smooth); elsewhere the aligned depth
+stays. Dynamic pixels are left alone (the neighbours see the mover elsewhere).
 
 Hand-written on OpenCV's remap and box filter rather than an MVS library: the ones on
 PyPI (COLMAP's patch-match via pycolmap) need CUDA, and Open3D has no stereo.
