@@ -426,9 +426,9 @@ def main(argv: list[str] | None = None) -> int:
                              "error (0: off)")
     parser.add_argument("--propagate-sigma", type=float,
                         default=PhotometricOptions.propagate_sigma,
-                        help="the sweep's reliable matches correct unmatched pixels too, "
-                             "spread with a Gaussian of this fraction of the long side "
-                             "(0: off)")
+                        help="where the sweep's precise matches find the prior clearly "
+                             "off, their correction spread over their surfaces with a "
+                             "Gaussian of this fraction of the long side (0: off)")
     parser.add_argument("--consistency", default=None,
                         help="multi-view depth check before static fusion: "
                              "'off' or REL_TOL,MIN_AGREEING[,avg][,median] (median: of the "

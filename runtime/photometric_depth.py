@@ -388,7 +388,9 @@ def refine_depth_photometric(frames: np.ndarray, depths: np.ndarray, K: np.ndarr
     With it each matched pixel takes the inverse-variance mean of the two log depths, the
     match's sigma being its pixel error over the pixel's parallax (an accurate prior is
     kept, a poor one replaced where the parallax allows); without it matched pixels are
-    replaced.
+    replaced. With options.propagate_sigma, a prior the matches measured clearly worse than
+    themselves (or any prior, without prior_sigma) is first corrected on their surfaces,
+    unmatched pixels included (`propagated_correction`).
     in_place: write the result into depths (a float32 array; a frame's refinement reads
     only its own depth, so the result is the same) instead of a copy of it.
     workers: frames swept in this many forked processes (`sfm.parallel`; same result).
