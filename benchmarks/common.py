@@ -8,6 +8,7 @@ import os
 import platform
 import sys
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import fields, is_dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -147,3 +148,39 @@ def still_camera_regions(foreground: np.ndarray) -> tuple[np.ndarray, np.ndarray
     fg = foreground.astype(np.uint8)
     return (cv2.erode(fg, np.ones((5, 5), np.uint8)) > 0,
             cv2.dilate(fg, np.ones((21, 21), np.uint8)) > 0)
+
+
+def apply_overrides(options: Any, settings: Sequence[str]) -> Any:
+    """A dataclass of options with `section.field=value` settings applied (nested with dots;
+    value parsed as JSON, else str).
+
+    Raises:
+        BenchmarkError: a malformed setting or a field the options do not have.
+    """
+    for setting in settings:
+        key, sep, text = setting.partition("=")
+        if not sep or not key:
+            raise BenchmarkError(f"--set {setting!r}: expected section.field=value")
+        try:
+            value: Any = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        options = _replace_path(options, key.split("."), value, setting)
+    return options
+
+
+def _replace_path(obj: Any, path: list[str], value: Any, setting: str) -> Any:
+    names = {f.name for f in fields(obj)} if is_dataclass(obj) else set()
+    if path[0] not in names:
+        raise BenchmarkError(f"--set {setting!r}: {type(obj).__name__} has no field "
+                             f"{path[0]!r}")
+    if len(path) == 1:
+        current = getattr(obj, path[0])
+        if isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        try:  # the options' own checks (__post_init__) say what is wrong with the value
+            return replace(obj, **{path[0]: value})
+        except (TypeError, ValueError) as err:
+            raise BenchmarkError(f"--set {setting!r}: {err}") from None
+    return replace(obj, **{path[0]: _replace_path(getattr(obj, path[0]), path[1:], value,
+                                                   setting)})

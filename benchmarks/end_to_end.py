@@ -18,8 +18,10 @@ Reported per clip and per group: ATE, RPE trans / rot (Sim(3), `metrics.pose_met
 registered fraction, failure (< 80 % registered), wall time, the runtime's depth agreement
 (median correlation of the SfM's and the depth network's log depth; <= 0 is flagged by
 `datap-run`); for static-camera clips the
-camera-centre spread relative to the scene depth; for DAVIS and in-the-wild clips success,
-the dynamic precision against the DAVIS masks and a preview picture (docs/images/e2e_*.png).
+camera-centre spread relative to the scene depth; for DAVIS and in-the-wild clips success
+and a preview picture (docs/images/e2e_*.png); on the generated clips (their movers' masks)
+and DAVIS (the main object's) the dynamic precision and recall of our labels, and of the
+segmentation's own labels before the tracks the SfM found moving were added (`_seg`).
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ __all__ = [
     "all_goals",
     "camera_centre_spread",
     "dynamic_precision",
+    "dynamic_recall",
     "goal_checks",
     "goal_subject",
     "main",
@@ -130,15 +133,10 @@ def camera_centre_spread(world_from_cam: np.ndarray, points_world: np.ndarray) -
     return spread / depth if depth > 0 else math.nan
 
 
-def dynamic_precision(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
-                      masks: np.ndarray) -> tuple[float, int]:
-    """Share of the visible samples of the tracks called dynamic that lie on the mask, and
-    how many tracks were called dynamic.
-
-    tracks: [N, T, 2] pixels, x then y, in the masks' pixels; visible: [N, T] bool;
-    is_dynamic: [N] bool; masks: [T, H, W] bool (the moving object). NaN when no visible
-    sample of a dynamic track exists.
-    """
+def _on_mask(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
+             masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every visible sample: whether it lies on the mask, and whether its track is
+    called dynamic ([S] bool each); arguments as in `dynamic_precision`."""
     tracks = np.asarray(tracks, float)
     visible = np.asarray(visible, bool)
     is_dynamic = np.asarray(is_dynamic, bool)
@@ -148,13 +146,49 @@ def dynamic_precision(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.nd
         raise ValueError(f"shapes disagree: tracks {tracks.shape}, visible {visible.shape}, "
                          f"is_dynamic {is_dynamic.shape}, masks {masks.shape}")
     H, W = masks.shape[1:]
-    sel = visible & is_dynamic[:, None]
-    n, t = np.nonzero(sel)
-    if not len(n):
-        return math.nan, int(is_dynamic.sum())
+    n, t = np.nonzero(visible)
     x = np.clip(np.rint(tracks[n, t, 0]).astype(int), 0, W - 1)
     y = np.clip(np.rint(tracks[n, t, 1]).astype(int), 0, H - 1)
-    return float(masks[t, y, x].mean()), int(is_dynamic.sum())
+    return masks[t, y, x], is_dynamic[n]
+
+
+def dynamic_precision(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
+                      masks: np.ndarray) -> tuple[float, int]:
+    """Share of the visible samples of the tracks called dynamic that lie on the mask, and
+    how many tracks were called dynamic.
+
+    tracks: [N, T, 2] pixels, x then y, in the masks' pixels; visible: [N, T] bool;
+    is_dynamic: [N] bool; masks: [T, H, W] bool (the moving object). NaN when no visible
+    sample of a dynamic track exists.
+    """
+    on, dyn = _on_mask(tracks, visible, is_dynamic, masks)
+    return (float(on[dyn].mean()) if dyn.any() else math.nan), int(np.sum(is_dynamic))
+
+
+def dynamic_recall(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
+                   masks: np.ndarray) -> float:
+    """Share of the visible track samples on the mask whose track is called dynamic (NaN
+    when no visible sample lies on it); arguments as in `dynamic_precision`."""
+    on, dyn = _on_mask(tracks, visible, is_dynamic, masks)
+    return float(dyn[on].mean()) if on.any() else math.nan
+
+
+def mask_rows(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
+              masks: np.ndarray, moving_after_sfm: np.ndarray | None) -> dict[str, Any]:
+    """A row's dynamic precision and recall against the masks, and the same for the
+    segmentation's own labels (before the tracks the SfM found moving were added) when
+    there were such tracks."""
+    row: dict[str, Any] = {}
+    row["dyn_precision"], row["tracks_dynamic"] = dynamic_precision(tracks, visible,
+                                                                    is_dynamic, masks)
+    row["dyn_recall"] = dynamic_recall(tracks, visible, is_dynamic, masks)
+    moved = (np.zeros(len(is_dynamic), bool) if moving_after_sfm is None
+             else np.asarray(moving_after_sfm, bool))
+    row["tracks_moving_after_sfm"] = int(moved.sum())
+    seg = np.asarray(is_dynamic, bool) & ~moved
+    row["dyn_precision_seg"] = dynamic_precision(tracks, visible, seg, masks)[0]
+    row["dyn_recall_seg"] = dynamic_recall(tracks, visible, seg, masks)
+    return row
 
 
 def pose_row(gt_t: np.ndarray, gt_poses: np.ndarray, est_t: np.ndarray,
@@ -182,7 +216,8 @@ def _median(values: Iterable[Any]) -> float:
 def aggregate_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """One row per (group, variant): clips, n/a, failures, success rate, medians of ATE,
     ATE %, RPE trans, RPE rot and spread over the runs that did not fail, mean registered
-    fraction, median dynamic precision, total and median wall seconds."""
+    fraction, median dynamic precision and recall (also of the segmentation's own labels),
+    total and median wall seconds."""
     out = []
     keys = list(dict.fromkeys((r["group"], r["variant"]) for r in rows))
     for group, variant in keys:
@@ -202,6 +237,9 @@ def aggregate_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                                  else math.nan),
             spread=_median(r.get("spread") for r in ran),
             dyn_precision=_median(r.get("dyn_precision") for r in ran),
+            dyn_recall=_median(r.get("dyn_recall") for r in ran),
+            dyn_precision_seg=_median(r.get("dyn_precision_seg") for r in ran),
+            dyn_recall_seg=_median(r.get("dyn_recall_seg") for r in ran),
             wall_s=float(sum(_finite(r.get("wall_s") for r in ran))) if ran else math.nan,
             wall_s_median=_median(r.get("wall_s") for r in ran),
         ))
@@ -391,8 +429,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
             row.update(still_camera_rates(result, clip))
     if clip.masks_dir is not None:
         masks = _read_masks(clip.frames_dir, clip.masks_dir, result.image_size)
-        row["dyn_precision"], row["tracks_dynamic"] = dynamic_precision(
-            result.tracks, result.visible, result.is_dynamic, masks)
+        row.update(mask_rows(result.tracks, result.visible, result.is_dynamic, masks,
+                             result.moving_after_sfm))
     if clip.group in ("davis", "clips"):  # success: no error and >= 80 % registered
         row["success"] = not row["failed"]
     if preview_path is not None and result.preview_frame is not None:
@@ -546,7 +584,7 @@ def generated_clips(n: int, num_frames: int, work_dir: Path) -> list[ClipInput]:
                 difficulty = clip.meta["difficulty"]
             synth.write_clip(clip, clip_dir, video=False)
         out.append(ClipInput(difficulty, f"{difficulty}_{seed}", clip_dir / "frames", 24.0,
-                             clip_dir / "gt_poses_tum.txt"))
+                             clip_dir / "gt_poses_tum.txt", masks_dir=clip_dir / "masks"))
     return out
 
 
@@ -630,7 +668,8 @@ CLIP_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
     ("registered", "registered", ""), ("ate", "ATE", ".4f"), ("ate_pct", "ATE %", ".2f"),
     ("rpe_trans", "RPE trans", ".4f"), ("rpe_rot_deg", "RPE rot (deg)", ".3f"),
-    ("failed_str", "failed", ""), ("depth_agreement", "depth agreement", "+.2f"),
+    ("failed_str", "failed", ""), ("dyn_precision", "dyn. P", ".2f"),
+    ("dyn_recall", "dyn. R", ".2f"), ("depth_agreement", "depth agreement", "+.2f"),
     ("wall_s", "wall (s)", ".1f"), ("note", "note", ""),
 )
 STATIC_COLUMNS: tuple[Column, ...] = (
@@ -643,7 +682,9 @@ STATIC_COLUMNS: tuple[Column, ...] = (
 REAL_COLUMNS: tuple[Column, ...] = (
     ("clip", "clip", ""), ("variant", "method", ""), ("status", "status", ""),
     ("registered", "registered", ""), ("success_str", "success", ""),
-    ("dyn_precision", "dynamic precision", ".3f"), ("tracks_dynamic", "dynamic tracks", ""),
+    ("dyn_precision", "dynamic precision", ".3f"), ("dyn_recall", "dynamic recall", ".3f"),
+    ("tracks_dynamic", "dynamic tracks", ""),
+    ("tracks_moving_after_sfm", "of them found moving by the SfM", ""),
     ("depth_agreement", "depth agreement", "+.2f"), ("wall_s", "wall (s)", ".1f"),
     ("preview", "preview", ""), ("note", "note", ""),
 )
@@ -653,7 +694,8 @@ AGGREGATE_COLUMNS: tuple[Column, ...] = (
     ("ate_pct", "ATE % (median)", ".2f"), ("ate", "ATE (median)", ".4f"),
     ("rpe_trans", "RPE trans (median)", ".4f"), ("rpe_rot_deg", "RPE rot deg (median)", ".3f"),
     ("spread", "spread (median)", ".4f"), ("dyn_precision", "dyn. precision", ".3f"),
-    ("wall_s", "wall total (s)", ".0f"), ("goal", "goal met?", ""),
+    ("dyn_recall", "dyn. recall", ".3f"), ("wall_s", "wall total (s)", ".0f"),
+    ("goal", "goal met?", ""),
 )
 GOAL_COLUMNS: tuple[Column, ...] = (
     ("group", "group", ""), ("goal", "goal", ""), ("ours", "ours", ""), ("met_str", "met?", ""),

@@ -64,7 +64,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sfm  # noqa: E402
 import synth  # noqa: E402
-from benchmarks.common import BenchmarkError, format_table, run_info, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    BenchmarkError,
+    apply_overrides,
+    format_table,
+    run_info,
+    write_json,
+)
 from metrics.cloud import (  # noqa: E402
     apply_sim3,
     nearest_distance,
@@ -439,6 +445,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--consistency-offsets", default=None,
                         help="neighbour frames of the depth check, comma list (default "
                              f"{','.join(map(str, ConsistencyOptions.offsets))})")
+    parser.add_argument("--set", dest="settings", action="append", default=[],
+                        metavar="SECTION.FIELD=VALUE",
+                        help="override a FusionOptions field after the flags above, nested "
+                             "with dots, value as JSON (e.g. photometric.best_of=3); "
+                             "repeatable")
     parser.add_argument("--cache", type=Path, default=Path("runs/fusion_bench"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/fusion.json"))
     parser.add_argument("--render-synth", type=Path, default=None,
@@ -479,6 +490,7 @@ def main(argv: list[str] | None = None) -> int:
                                 max_static_frames=args.max_static_frames,
                                 consistency=consistency_option(args.consistency,
                                                                args.consistency_offsets))
+        options = apply_overrides(options, args.settings)
         if args.render_seed is not None:
             if args.png is None:
                 raise BenchmarkError("--render-seed needs --png")

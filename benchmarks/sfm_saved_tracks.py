@@ -24,7 +24,6 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +32,14 @@ import numpy as np
 if __package__ in (None, ""):  # run as a script: make the project root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import BenchmarkError, Column, format_table, run_info, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    BenchmarkError,
+    Column,
+    apply_overrides,
+    format_table,
+    run_info,
+    write_json,
+)
 from benchmarks.end_to_end import pose_row  # noqa: E402
 from metrics.pose import MIN_REGISTERED_FRACTION  # noqa: E402
 from runtime.pipeline import sfm_static_weight  # noqa: E402
@@ -47,38 +53,6 @@ COLUMNS: list[Column] = [
     ("ate_pct", "ATE %", ".2f"), ("failed", "failed", ""), ("focal_px", "focal px", ".1f"),
     ("sfm_s", "SfM s", ".1f"), ("ba_s", "BA s", ".1f"),
 ]
-
-
-def apply_overrides(options: PipelineOptions, settings: Sequence[str]) -> PipelineOptions:
-    """options with `section.field=value` settings applied (value parsed as JSON, else str).
-
-    Raises:
-        BenchmarkError: a malformed setting or a field the options do not have.
-    """
-    for setting in settings:
-        key, sep, text = setting.partition("=")
-        if not sep or not key:
-            raise BenchmarkError(f"--set {setting!r}: expected section.field=value")
-        try:
-            value: Any = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        options = _replace_path(options, key.split("."), value, setting)
-    return options
-
-
-def _replace_path(obj: Any, path: list[str], value: Any, setting: str) -> Any:
-    names = {f.name for f in fields(obj)} if is_dataclass(obj) else set()
-    if path[0] not in names:
-        raise BenchmarkError(f"--set {setting!r}: {type(obj).__name__} has no field "
-                             f"{path[0]!r}")
-    if len(path) == 1:
-        current = getattr(obj, path[0])
-        if isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
-        return replace(obj, **{path[0]: value})
-    return replace(obj, **{path[0]: _replace_path(getattr(obj, path[0]), path[1:], value,
-                                                   setting)})
 
 
 def load_saved(path: Path) -> dict[str, Any]:

@@ -48,12 +48,19 @@ def _parse_intrinsics(text: str) -> tuple[float, float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def _moving_note(summary: dict) -> str:
+    """', N of them found moving by the SfM' when the relabel found any."""
+    n = summary.get("tracks_moving_after_sfm", 0)
+    return f", {n} of them found moving by the SfM" if n else ""
+
+
 def _print_summary(result, out: Path) -> None:
     s = result.summary()
     times = ", ".join(f"{k} {v:.1f} s" for k, v in s["time_s"].items())
     print(f"{s['frames']} frames, {s['registered']} registered ({result.status}); "
           f"focal {s['focal_px']:.1f} px; tracks {s['tracks']} "
-          f"({s['tracks_static']} static, {s['tracks_dynamic']} dynamic); "
+          f"({s['tracks_static']} static, {s['tracks_dynamic']} dynamic"
+          f"{_moving_note(s)}); "
           f"{s['points']} points ({s['points_dynamic']} dynamic)")
     print(f"time: {times}")
     if result.status != "ok":
@@ -160,6 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="do not test whether the camera is still (by default, when the "
                              "background does not move at all, every track that moves is "
                              "dynamic)")
+    parser.add_argument("--keep-labels", action="store_true",
+                        help="keep the segmentation's labels as they are (by default, after "
+                             "the SfM, static-labelled tracks that no static point explains "
+                             "under the reconstructed cameras, among others that move, are "
+                             "labelled dynamic: a mover the camera follows)")
     parser.add_argument("--fast-fusion", action="store_true",
                         help="fuse the aligned depth as it is: no plane sweep against "
                              "neighbour frames (about 0.2-0.4 s a frame less; a less "
@@ -213,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             resize_long_side=args.resize,
             **({"static_camera_test": None} if args.no_still_test else {}),
             **({"refine": None} if args.no_refine else {}),
+            **({"relabel": None} if args.keep_labels else {}),
             fusion=FusionOptions(max_static_frames=args.max_static_frames,
                                  **({"photometric": None} if args.fast_fusion else {})))
         if args.demo:

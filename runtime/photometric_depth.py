@@ -82,6 +82,9 @@ class PhotometricOptions:
                              f"{self.window_px}")
         if not (self.search_rel > 0 and self.max_cost > 0 and self.best_of >= 1):
             raise ValueError("search_rel and max_cost must be positive, best_of >= 1")
+        if self.best_of > len(self.offsets):  # the cost would be inf everywhere
+            raise ValueError(f"best_of ({self.best_of}) cannot exceed the number of "
+                             f"neighbour frames ({len(self.offsets)})")
         if self.prior_check_parallax < 0:
             raise ValueError(f"prior_check_parallax must be >= 0, got "
                              f"{self.prior_check_parallax}")

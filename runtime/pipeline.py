@@ -78,6 +78,11 @@ class PipelineOptions:
     track that moves is dynamic.
     refine: with the network tracker, sharpen its positions by LK on the frames as read
     (runtime.lk_refine; the network works at 256x192); None: the network's positions.
+    relabel: after the SfM, static-labelled tracks that no static point explains under
+    the reconstructed cameras, among others that move, are labelled dynamic
+    (`sfm.unexplained_tracks`: a mover the camera follows); None: the segmentation's
+    labels are final. The SfM itself never sees the change; the labels written out, the
+    preview and the fusion's dynamic masks do.
     """
 
     num_tracks: int = 768
@@ -95,6 +100,7 @@ class PipelineOptions:
     fusion: FusionOptions = FusionOptions()
     static_camera_test: StaticCameraOptions | None = StaticCameraOptions()
     refine: RefineOptions | None = RefineOptions()
+    relabel: sfm.UnexplainedTrackOptions | None = sfm.UnexplainedTrackOptions()
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -297,6 +303,12 @@ class Pipeline:
         start = time.perf_counter()
         rec = self._sfm(stream, is_dynamic, dyn_prob, read_size, input_size, progress)
         timings["sfm"] = time.perf_counter() - start
+        start = time.perf_counter()
+        moving = self._moving_after_sfm(stream, is_dynamic, rec)
+        is_dynamic = is_dynamic | moving
+        dyn_prob = np.where(moving, 1.0, dyn_prob)
+        info["tracks_moving_after_sfm"] = int(moving.sum())
+        timings["segment"] += time.perf_counter() - start  # it is segmentation, done late
 
         camera = rec.camera
         intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
@@ -335,7 +347,7 @@ class Pipeline:
                       sfm_point_inlier=rec.point_inlier, timings_s=timings,
                       info=info, preview_frame=preview[0] if preview else None,
                       work_frames=work, work_K=work_K, depth_maps=depth_maps,
-                      aligned_depth=aligned)
+                      aligned_depth=aligned, moving_after_sfm=moving)
 
     def _segment(self, stream, tracks_work: np.ndarray, depth_maps: np.ndarray | None,
                  input_size: tuple[int, int], work_size: tuple[int, int],
@@ -415,6 +427,18 @@ class Pipeline:
             raise InputError(f"no camera motion could be recovered: {err}") from err
         finally:
             bar.close()
+
+    def _moving_after_sfm(self, stream, is_dynamic: np.ndarray,
+                          rec: sfm.Reconstruction) -> np.ndarray:
+        """[N] bool: static-labelled tracks the reconstruction cannot explain (all False
+        with options.relabel None, or without a metric reconstruction: a rotation-only
+        one cannot explain parallax)."""
+        opts = self.options.relabel
+        if opts is None or rec.status != "ok" or rec.registered.sum() < opts.min_views:
+            return np.zeros(len(is_dynamic), bool)
+        return sfm.unexplained_tracks(stream.tracks, stream.visible, ~is_dynamic,
+                                      rec.cam_from_world, rec.camera.K, rec.point_inlier,
+                                      rec.camera.k1, opts)
 
     def _workers(self) -> int:
         """Processes for the parallel parts of the SfM and the fusion."""

@@ -5,7 +5,8 @@ Files (all written into a staging folder and renamed, so nothing is half-written
   line per registered frame (TUM: t x y z qx qy qz qw);
 - cameras.json: image size, fx, fy, cx, cy (input pixels), registered flags, status;
 - tracks.npz: tracks [N, T, 2] input pixels, visible [N, T], dynamic [N] probability,
-  query_frame [N];
+  is_dynamic [N] (the decision), query_frame [N], moving_after_sfm [N] (the tracks the
+  SfM's cameras found moving, labelled dynamic after it);
 - points.ply (static + dynamic), static.ply, dynamic.ply (with a per-point frame_index);
 - summary.json (counts, focal, time per stage), preview.png, and tracks.mp4 on request.
 """
@@ -63,6 +64,9 @@ class Result:
     work_K: np.ndarray | None = None  # [3, 3] the camera at work resolution
     depth_maps: np.ndarray | None = None  # [T, h, w] relative depth at work resolution
     aligned_depth: np.ndarray | None = None  # [T, h, w] depth in SfM units (NaN = none)
+    # [N] bool: labelled static by the segmentation, found moving after the SfM (dynamic
+    # probability then 1; see PipelineOptions.relabel)
+    moving_after_sfm: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -100,7 +104,10 @@ class Result:
             (staging / "cameras.json").write_text(json.dumps(cams, indent=2))
             np.savez_compressed(staging / "tracks.npz", tracks=self.tracks.astype(np.float32),
                                 visible=self.visible, dynamic=self.dynamic.astype(np.float32),
-                                is_dynamic=self.is_dynamic, query_frame=self.query_frame)
+                                is_dynamic=self.is_dynamic, query_frame=self.query_frame,
+                                moving_after_sfm=(np.zeros(len(self.is_dynamic), bool)
+                                                  if self.moving_after_sfm is None
+                                                  else self.moving_after_sfm))
             static = self.frame_index < 0
             write_ply(staging / "points.ply", self.points, self.colors, self.frame_index)
             write_ply(staging / "static.ply", self.points[static], self.colors[static])

@@ -10,6 +10,7 @@ See `sfm.pipeline` for the stages and `sfm.scene` for the data types and convent
 from sfm.errors import SfmCancelled, SfmError, SfmInputError
 from sfm.pipeline import SKIPPABLE_STAGES, STAGES, PipelineOptions, reconstruct
 from sfm.scene import STATUSES, Camera, Reconstruction
+from sfm.track_motion import UnexplainedTrackOptions, unexplained_tracks
 
 __all__ = [
     "reconstruct",
@@ -22,4 +23,6 @@ __all__ = [
     "SfmError",
     "SfmInputError",
     "SfmCancelled",
+    "UnexplainedTrackOptions",
+    "unexplained_tracks",
 ]

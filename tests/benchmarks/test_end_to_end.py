@@ -59,6 +59,25 @@ def test_dynamic_precision_counts_visible_samples_on_the_mask():
         e2e.dynamic_precision(tracks[:, :1], visible, is_dyn, masks)
 
 
+def test_dynamic_recall_and_the_labels_before_the_sfm():
+    masks = np.zeros((2, 10, 20), bool)
+    masks[:, :, 10:] = True
+    tracks = np.array([[[15, 5], [15, 5]],  # on the mask twice, dynamic
+                       [[12, 5], [12, 5]],  # on the mask twice, found moving by the SfM
+                       [[18, 5], [3, 3]],  # on then off, static
+                       [[3, 3], [3, 3]]], float)  # off, static
+    visible = np.ones((4, 2), bool)
+    is_dyn = np.array([True, True, False, False])
+    assert e2e.dynamic_recall(tracks, visible, is_dyn, masks) == pytest.approx(4 / 5)
+    assert math.isnan(e2e.dynamic_recall(tracks, visible, is_dyn, np.zeros_like(masks)))
+    row = e2e.mask_rows(tracks, visible, is_dyn, masks, np.array([False, True, False, False]))
+    assert row["dyn_precision"] == 1.0 and row["dyn_recall"] == pytest.approx(4 / 5)
+    assert row["tracks_moving_after_sfm"] == 1 and row["tracks_dynamic"] == 2
+    assert row["dyn_precision_seg"] == 1.0 and row["dyn_recall_seg"] == pytest.approx(2 / 5)
+    same = e2e.mask_rows(tracks, visible, is_dyn, masks, None)
+    assert same["dyn_recall_seg"] == same["dyn_recall"]
+
+
 # --- pose_row -----------------------------------------------------------------------------
 def test_pose_row_is_exact_for_a_scaled_copy_and_flags_missing_frames():
     rng = np.random.default_rng(2)

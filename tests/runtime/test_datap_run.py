@@ -65,3 +65,5 @@ def test_fusion_flags_reach_the_pipeline_options(monkeypatch):
     assert seen[0].fusion.max_static_frames == 300 and seen[0].fusion.photometric is None
     assert cli.main(["--demo"]) == 0
     assert seen[1].fusion.max_static_frames == 0 and seen[1].fusion.photometric is not None
+    assert seen[1].relabel is not None
+    assert cli.main(["--demo", "--keep-labels"]) == 0 and seen[2].relabel is None

@@ -226,3 +226,5 @@ def test_neighbours_and_bad_input():
         PhotometricOptions(prior_check_parallax=-1.0)
     with pytest.raises(ValueError, match="propagate"):
         PhotometricOptions(propagate_sigma=-0.1)
+    with pytest.raises(ValueError, match="cannot exceed"):
+        PhotometricOptions(offsets=(-1, 1), best_of=3)

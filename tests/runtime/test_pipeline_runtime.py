@@ -206,3 +206,28 @@ def test_a_second_focal_hypothesis_is_reported(easy_clip, monkeypatch, capsys, t
     _print_summary(result, tmp_path)
     out = capsys.readouterr().out
     assert "ran from 166 and 521 px" in out and "ended at 305 px against 183 px" in out
+
+
+def test_tracks_the_sfm_finds_moving_become_dynamic(easy_clip, monkeypatch, tmp_path):
+    import sfm
+
+    calls = []
+
+    def found(tracks, visible, static, cam_from_world, K, trusted, k1, options):
+        calls.append((static.copy(), options))
+        moving = np.zeros(len(static), bool)
+        moving[np.flatnonzero(static)[:5]] = True
+        return moving
+
+    monkeypatch.setattr(sfm, "unexplained_tracks", found)
+    res = _lk_pipeline().run(easy_clip.frames, fps=easy_clip.fps, progress=False)
+    assert len(calls) == 1 and res.moving_after_sfm.sum() == 5
+    moved = res.moving_after_sfm
+    assert calls[0][0][moved].all()  # only static-labelled tracks were offered
+    assert res.is_dynamic[moved].all() and np.all(res.dynamic[moved] == 1.0)
+    assert res.summary()["tracks_moving_after_sfm"] == 5
+    with np.load(res.save(tmp_path / "out") / "tracks.npz") as t:
+        assert t["moving_after_sfm"].sum() == 5 and t["is_dynamic"][t["moving_after_sfm"]].all()
+    kept = _lk_pipeline(relabel=None).run(easy_clip.frames, fps=easy_clip.fps, progress=False)
+    assert len(calls) == 1 and not kept.moving_after_sfm.any()
+    assert kept.summary()["tracks_moving_after_sfm"] == 0
