@@ -109,15 +109,46 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+#: numerical packages whose versions a result depends on (a fresh install on another VM
+#: gave other reconstructions of the same generated clips, twenty-first session)
+NUMERIC_PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnxruntime", "open3d")
+
+
+def package_versions(names: Sequence[str] = NUMERIC_PACKAGES) -> dict[str, str]:
+    """Installed version of each named distribution ("missing" where not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in names:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else the machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def run_info(extra_versions: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """Where and when a benchmark ran: command line, time (UTC), host, CPUs, versions."""
+    """Where and when a benchmark ran: command line, time (UTC), host, CPU model and
+    count, Python and the numerical packages' versions (plus extra_versions)."""
     return {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
-        **({"versions": dict(extra_versions)} if extra_versions else {}),
+        "versions": {**package_versions(), **dict(extra_versions or {})},
     }
 
 

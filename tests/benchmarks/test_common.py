@@ -72,3 +72,16 @@ def test_json_is_strict(tmp_path):
     assert jsonable(payload) == {"a": None, "b": [1.0, None], "c": str(tmp_path), "3": [{"d": 2}]}
     write_json(tmp_path / "sub" / "out.json", payload)
     assert json.loads((tmp_path / "sub" / "out.json").read_text())["a"] is None
+
+
+def test_run_info_names_the_machine_and_the_numerical_packages():
+    from benchmarks.common import NUMERIC_PACKAGES, package_versions, run_info
+
+    info = run_info({"model": "x1"})
+    assert info["cpu"] and info["cpu_count"] >= 1
+    assert set(NUMERIC_PACKAGES) <= set(info["versions"]) and info["versions"]["model"] == "x1"
+    import numpy
+
+    assert info["versions"]["numpy"] == numpy.__version__
+    assert package_versions(["no-such-distribution-here"]) == {
+        "no-such-distribution-here": "missing"}
