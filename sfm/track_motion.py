@@ -42,8 +42,10 @@ class UnexplainedTrackOptions:
     num_neighbours: int = 8
     neighbour_step: int = 4
     #: when more than this share of the tested tracks is flagged, the cameras rather than
-    #: the tracks are in doubt, and none is returned
-    max_flagged_share: float = 0.3
+    #: the tracks are in doubt, and none is returned (segmentations that miss most of a
+    #: mover leave a third of the tested tracks on it: generated clip 18 of the
+    #: end-to-end set, 35 %)
+    max_flagged_share: float = 0.5
 
     def __post_init__(self) -> None:
         if self.min_views < 3 or self.num_neighbours < 1 or self.neighbour_step < 1:
