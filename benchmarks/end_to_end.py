@@ -407,6 +407,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
     row.update(status=result.status, time_s=dict(result.timings_s),
                focal_px=result.intrinsics[0],
                tracks_dynamic=int(result.is_dynamic.sum()), tracks=int(len(result.is_dynamic)),
+               tracks_moving_after_sfm=int(np.sum(result.moving_after_sfm))
+               if result.moving_after_sfm is not None else 0,
                segmentation=result.info.get("segmentation"),
                sfm_time_s=result.info.get("sfm_timings_s"),
                depth_agreement=result.info.get("depth_agreement"))
