@@ -109,8 +109,9 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-#: numerical packages whose versions a result depends on (a fresh install on another VM
-#: gave other reconstructions of the same generated clips, twenty-first session)
+#: numerical packages whose versions a result depends on (another VM gave other
+#: reconstructions of the same generated clips: OpenBLAS's CPU-specific kernels,
+#: twenty-first session)
 NUMERIC_PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnxruntime", "open3d")
 
 
@@ -138,14 +139,29 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def blas_kernels() -> str:
+    """OpenBLAS's kernel family in use (e.g. "Haswell"; OPENBLAS_CORETYPE overrides it),
+    "unknown" without threadpoolctl. Reconstructions depend on it: the same tracks give
+    other SfM results with other kernels (twenty-first session)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return "unknown"
+    names = [f"{i.get('internal_api')} {i.get('architecture')}" for i in threadpool_info()
+             if i.get("user_api") == "blas"]
+    return ", ".join(names) or "unknown"
+
+
 def run_info(extra_versions: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Where and when a benchmark ran: command line, time (UTC), host, CPU model and
-    count, Python and the numerical packages' versions (plus extra_versions)."""
+    count, the BLAS kernels, Python and the numerical packages' versions (plus
+    extra_versions)."""
     return {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
         "cpu": cpu_model(),
+        "blas": blas_kernels(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "versions": {**package_versions(), **dict(extra_versions or {})},

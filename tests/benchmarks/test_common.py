@@ -78,7 +78,7 @@ def test_run_info_names_the_machine_and_the_numerical_packages():
     from benchmarks.common import NUMERIC_PACKAGES, package_versions, run_info
 
     info = run_info({"model": "x1"})
-    assert info["cpu"] and info["cpu_count"] >= 1
+    assert info["cpu"] and info["cpu_count"] >= 1 and info["blas"]
     assert set(NUMERIC_PACKAGES) <= set(info["versions"]) and info["versions"]["model"] == "x1"
     import numpy
 
