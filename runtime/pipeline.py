@@ -434,7 +434,7 @@ class Pipeline:
         with options.relabel None, or without a metric reconstruction: a rotation-only
         one cannot explain parallax)."""
         opts = self.options.relabel
-        if opts is None or rec.status != "ok" or rec.registered.sum() < opts.min_views:
+        if opts is None or rec.status != "ok":
             return np.zeros(len(is_dynamic), bool)
         return sfm.unexplained_tracks(stream.tracks, stream.visible, ~is_dynamic,
                                       rec.cam_from_world, rec.camera.K, rec.point_inlier,

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.special import chdtrc  # = scipy.stats.chi2.sf, without scipy.stats' 0.45 s import
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
-           "NeighbourVoteOptions", "neighbour_vote",
+           "NeighbourVoteOptions", "neighbour_vote", "image_neighbours",
            "noise_sigma_px", "inconsistent_tracks"]
 
 
@@ -200,6 +200,16 @@ class NeighbourVoteOptions:
     min_agreements: int = 10
 
 
+def image_neighbours(xy: np.ndarray, k: int) -> np.ndarray:
+    """[M, k] indices of the k nearest other points of each of xy [M, 2] (M > k)."""
+    # scipy's k-d tree rather than OpenCV's FLANN: exact neighbours, and no index build
+    # per frame worth caching
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(xy).query(xy, k=k + 1)
+    return nn[:, 1:]  # the point itself comes first
+
+
 def neighbour_vote(tracks: np.ndarray, visible: np.ndarray, static: np.ndarray,
                    opts: NeighbourVoteOptions) -> np.ndarray:
     """[N] bool: the static-labelled tracks whose agreeing neighbours are mostly dynamic.
@@ -209,10 +219,6 @@ def neighbour_vote(tracks: np.ndarray, visible: np.ndarray, static: np.ndarray,
         static: [N] bool, tracks labelled static (the others count as dynamic).
         opts: see NeighbourVoteOptions.
     """
-    # scipy's k-d tree rather than OpenCV's FLANN: exact neighbours, and no index build
-    # per window worth caching
-    from scipy.spatial import cKDTree
-
     N, T = visible.shape
     step = max(int(opts.window_frames), 1)
     k = int(opts.num_neighbours)
@@ -224,8 +230,7 @@ def neighbour_vote(tracks: np.ndarray, visible: np.ndarray, static: np.ndarray,
             continue
         p = tracks[both, t0]
         flow = tracks[both, t0 + step] - p
-        _, nn = cKDTree(p).query(p, k=k + 1)
-        nn = nn[:, 1:]  # the track itself comes first
+        nn = image_neighbours(p, k)
         agree = np.linalg.norm(flow[nn] - flow[:, None], axis=2) < opts.max_flow_difference_px
         dyn = ~static[both][nn]
         agree_all[both] += agree.sum(axis=1)

@@ -17,8 +17,8 @@ import numpy as np
 
 from sfm.geometry import bearings_from_pixels, rt_from_poses
 from sfm.scene import Observations
-from sfm.track_filters import noise_sigma_px
-from sfm.triangulation import refine_points, reprojection_errors, triangulate_dlt
+from sfm.track_filters import image_neighbours, noise_sigma_px
+from sfm.triangulation import _segment_sum, refine_points, reprojection_errors, triangulate_dlt
 
 __all__ = ["UnexplainedTrackOptions", "track_fit_errors", "unexplained_tracks"]
 
@@ -97,8 +97,7 @@ def track_fit_errors(tracks: np.ndarray, visible: np.ndarray, cam_from_world: np
     # the point at infinity: the mean world direction of the track's rays (the
     # least-squares direction would be better only where the track fits poorly anyway)
     rays = np.einsum("mji,mj->mi", R[obs.frame], bearings_from_pixels(obs.xy, K))
-    direction = np.zeros((N, 3))
-    np.add.at(direction, obs.track, rays)
+    direction = _segment_sum(rays, obs.track, N)
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
     far, _ = reprojection_errors(R, np.zeros_like(t), K, obs, direction, k1)
     fit = np.fmin(_track_medians(err, obs.track, N, min_views),
@@ -111,9 +110,6 @@ def _neighbour_share(tracks: np.ndarray, visible: np.ndarray, marked: np.ndarray
     """[N] share of each track's k nearest image neighbours that are marked [N] among
     those counted [N] (neighbours with no verdict are no evidence either way), over every
     step-th frame it is visible in (0 where none was counted)."""
-    # scipy's k-d tree: exact neighbours, one small query per frame
-    from scipy.spatial import cKDTree
-
     N, T = visible.shape
     hits = np.zeros(N)
     seen = np.zeros(N)
@@ -121,10 +117,9 @@ def _neighbour_share(tracks: np.ndarray, visible: np.ndarray, marked: np.ndarray
         here = np.flatnonzero(visible[:, t] & np.all(np.isfinite(tracks[:, t]), axis=1))
         if len(here) <= k:
             continue
-        xy = tracks[here, t]
-        _, nn = cKDTree(xy).query(xy, k=k + 1)
-        hits[here] += marked[here][nn[:, 1:]].sum(axis=1)
-        seen[here] += counted[here][nn[:, 1:]].sum(axis=1)
+        nn = image_neighbours(tracks[here, t], k)
+        hits[here] += marked[here][nn].sum(axis=1)
+        seen[here] += counted[here][nn].sum(axis=1)
     return hits / np.maximum(seen, 1)
 
 
