@@ -367,12 +367,17 @@ def _pipeline_options(variant: str, threads: int | None):
 
 
 def save_tracks(path: Path, result, clip: ClipInput) -> None:
-    """The SfM's inputs of one run (tracks, visibility, dynamic probabilities and decisions,
-    image size, fps, the GT trajectory's path) for `benchmarks/sfm_saved_tracks.py`."""
+    """The SfM's inputs of one run (tracks, visibility, the segmentation's dynamic
+    probabilities and decisions, before the SfM's relabel; image size, fps, the GT
+    trajectory's path) for `benchmarks/sfm_saved_tracks.py`."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    moved = (np.zeros(len(result.is_dynamic), bool) if result.moving_after_sfm is None
+             else np.asarray(result.moving_after_sfm, bool))
+    dynamic = (result.dynamic if result.segmentation_dynamic is None
+               else result.segmentation_dynamic)
     tmp = path.with_name(path.name + ".partial.npz")
     np.savez_compressed(tmp, tracks=result.tracks, visible=result.visible,
-                        dynamic=result.dynamic, is_dynamic=result.is_dynamic,
+                        dynamic=dynamic, is_dynamic=result.is_dynamic & ~moved,
                         image_size=np.array(result.image_size), fps=result.fps,
                         gt_tum=str(Path(clip.gt_tum).resolve()) if clip.gt_tum is not None else "",
                         clip=clip.name, group=clip.group)

@@ -12,8 +12,10 @@ dots, values as JSON: `--set bundle_adjustment.inner_point_iterations=1`). Repor
 and in total: status, registered frames, ATE / ATE % of the GT extent (Sim(3), as
 `benchmarks/end_to_end.py`), failure (< 80 % registered), focal, SfM and BA seconds.
 
-The dynamic probabilities are saved as float32, so a rerun is not bit-identical to the
-`datap-run` that saved them; compare SfM variants with each other on the same files.
+The labels saved are the segmentation's, before the SfM's relabel (`PipelineOptions.relabel`
+in `runtime`): a rerun with the same code repeats the run's SfM. Files saved before the
+twenty-second session hold the relabelled labels (and float32 probabilities): their reruns
+are a second SfM, not a repeat; compare SfM variants with each other on the same files.
 """
 
 from __future__ import annotations

@@ -305,6 +305,7 @@ class Pipeline:
         timings["sfm"] = time.perf_counter() - start
         start = time.perf_counter()
         moving = self._moving_after_sfm(stream, is_dynamic, rec)
+        seg_prob = np.asarray(dyn_prob, np.float64)
         is_dynamic = is_dynamic | moving
         dyn_prob = np.where(moving, 1.0, dyn_prob)
         info["tracks_moving_after_sfm"] = int(moving.sum())
@@ -347,7 +348,8 @@ class Pipeline:
                       sfm_point_inlier=rec.point_inlier, timings_s=timings,
                       info=info, preview_frame=preview[0] if preview else None,
                       work_frames=work, work_K=work_K, depth_maps=depth_maps,
-                      aligned_depth=aligned, moving_after_sfm=moving)
+                      aligned_depth=aligned, moving_after_sfm=moving,
+                      segmentation_dynamic=seg_prob)
 
     def _segment(self, stream, tracks_work: np.ndarray, depth_maps: np.ndarray | None,
                  input_size: tuple[int, int], work_size: tuple[int, int],

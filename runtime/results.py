@@ -67,6 +67,9 @@ class Result:
     # [N] bool: labelled static by the segmentation, found moving after the SfM (dynamic
     # probability then 1; see PipelineOptions.relabel)
     moving_after_sfm: np.ndarray | None = None
+    # [N] float64: the segmentation's dynamic probability, before that relabel (what the
+    # SfM weighed, with is_dynamic & ~moving_after_sfm as its decisions)
+    segmentation_dynamic: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:

@@ -900,10 +900,12 @@ POSITIONING_COLLAPSE_RATIO = 0.01
 def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int,
               opts: GlobalPositioningOptions, max_retries: int = 2
               ) -> tuple[PositioningResult, np.ndarray, Observations]:
-    """Global positioning; where it collapses (`_check_positioning`), the frames whose
-    observations it mostly rejected are left out and it runs again (they are the ones
-    carrying the norm of the collapsed solution). Returns the result and the rotations
-    and observations it used (left-out frames: NaN rotation, no observations)."""
+    """Global positioning; where it collapses (`_check_positioning`), the frames carrying
+    the norm of the collapsed solution are left out and it runs again: those whose
+    observations it mostly rejected, and those far from every other camera
+    (`_isolated_frames`; the root too, which the next run then replaces by the frame with
+    the most observations). Returns the result and the rotations and observations it used
+    (left-out frames: NaN rotation, no observations, NaN translation)."""
     for attempt in range(max_retries + 1):
         pos = global_positioning(R, K, obs, N, root, opts)
         try:
@@ -915,19 +917,46 @@ def _position(R: np.ndarray, K: np.ndarray, obs: Observations, N: int, root: int
         T = R.shape[0]
         count = np.bincount(obs.frame, minlength=T)
         support = np.bincount(obs.frame, weights=pos.weight, minlength=T)
-        weak = np.isfinite(pos.t).all(axis=1) & (support < 0.5 * count)
+        posed = np.isfinite(pos.t).all(axis=1)
+        weak = posed & (support < 0.5 * count)
         weak[root] = False
-        positioned = int(np.isfinite(pos.t).all(axis=1).sum())
-        if not weak.any() or positioned - int(weak.sum()) < max(3, positioned // 2):
+        isolated = _isolated_frames(R, pos.t)
+        leave = weak | isolated
+        positioned = int(posed.sum())
+        if not leave.any() or positioned - int(leave.sum()) < max(3, positioned // 2):
             raise PositioningCollapsed(
                 f"global positioning collapsed ({int(weak.sum())} of {positioned} frames "
                 "weakly supported): the static tracks do not constrain the camera "
                 "translation; no trajectory is reported")
-        logger.info("positioning collapsed: leaving out %d weakly supported frames",
-                    int(weak.sum()))
-        R = np.where(weak[:, None, None], np.nan, R)
-        obs = obs.subset(~weak[obs.frame])
+        logger.info("positioning collapsed: leaving out %d weakly supported and %d isolated "
+                    "frames", int(weak.sum()), int(isolated.sum()))
+        R = np.where(leave[:, None, None], np.nan, R)
+        obs = obs.subset(~leave[obs.frame])
+        if leave[root]:
+            root = int(np.argmax(np.where(posed & ~leave, count, -1)))
     raise AssertionError("unreachable")
+
+
+#: a camera this many times further from the median camera centre than the median camera
+#: is isolated (`_isolated_frames`)
+ISOLATION_FACTOR = 10.0
+
+
+def _isolated_frames(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """[T] bool: posed frames whose camera centre is ISOLATION_FACTOR times further from the
+    median centre than the median frame is (R [T, 3, 3], t [T, 3] cam_from_world, NaN: not
+    posed). A collapsed positioning can put all cameras but a few onto one point and the
+    few far away (many_movers_1000000002 at f = 319.3 px: the root 98 from 25 cameras
+    within 0.3 of each other); the few then carry the norm."""
+    posed = posed_frames(R, t)
+    out = np.zeros(len(t), bool)
+    if posed.sum() < 3:
+        return out
+    centres = -np.einsum("tji,tj->ti", R[posed], t[posed])
+    dist = np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
+    typical = float(np.median(dist))
+    out[np.flatnonzero(posed)] = dist > ISOLATION_FACTOR * typical if typical > 0 else dist > 0
+    return out
 
 
 def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,

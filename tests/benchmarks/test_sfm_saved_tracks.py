@@ -41,12 +41,20 @@ def test_a_saved_clip_is_reconstructed_and_scored(tmp_path):
                                image_size=(320, 240))
     gt = tmp_path / "gt.txt"
     write_tum(gt, np.arange(12) / 24.0, clip.world_from_cam)
+    # two tracks the SfM relabelled afterwards: saved as the SfM saw them
+    moved = np.zeros(150, bool)
+    moved[:2] = True
+    seg = np.full(150, 0.1)
     result = SimpleNamespace(tracks=clip.tracks.astype(np.float32), visible=clip.visible,
-                             dynamic=np.full(150, 0.1, np.float32),
-                             is_dynamic=np.zeros(150, bool), image_size=(320, 240), fps=24.0)
+                             dynamic=np.where(moved, 1.0, seg).astype(np.float32),
+                             is_dynamic=moved.copy(), moving_after_sfm=moved,
+                             segmentation_dynamic=seg, image_size=(320, 240), fps=24.0)
     saved = tmp_path / "tracks" / "synthetic_default.npz"
     save_tracks(saved, result, _Clip("synthetic", "static", gt))
-    assert load_saved(saved)["image_size"] == (320, 240)
+    loaded = load_saved(saved)
+    assert loaded["image_size"] == (320, 240)
+    assert not loaded["is_dynamic"].any()
+    np.testing.assert_array_equal(loaded["dynamic"], seg)
     out = tmp_path / "out.json"
     assert main([str(saved.parent), "--json", str(out)]) == 0
     report = json.loads(out.read_text())

@@ -419,3 +419,53 @@ def test_a_failed_best_basin_run_leaves_the_second_basin_run(monkeypatch):
     with pytest.raises(SfmError, match="spoiled run 1"):
         _run(clip)
     assert len(calls) == 2
+
+
+def test_isolated_frames_are_the_few_cameras_far_from_all_others():
+    from sfm.pipeline import _isolated_frames
+
+    R = np.tile(np.eye(3), (6, 1, 1))
+    path = np.array([[0.1 * k, 0.0, 0.0] for k in range(6)])  # centres along x, 0.1 apart
+    assert not _isolated_frames(R, -path).any()  # t = -c for R = I
+    far = path.copy()
+    far[0] = [98.0, 0.0, 0.0]  # the root carrying the norm of a collapsed solution
+    assert _isolated_frames(R, -far).tolist() == [True, False, False, False, False, False]
+    unposed = -far
+    unposed[3] = np.nan
+    assert _isolated_frames(R, unposed).tolist() == [True, False, False, False, False, False]
+    assert not _isolated_frames(R[:2], -far[:2]).any()  # two cameras: nothing to compare
+
+
+def test_a_collapse_carried_by_the_root_leaves_it_out_and_reroots(monkeypatch):
+    import sfm.pipeline as pipeline
+    from sfm.global_positioning import PositioningResult
+    from sfm.scene import Observations
+
+    T = 6
+    R = np.tile(np.eye(3), (T, 1, 1))
+    obs = Observations(np.repeat(np.arange(4), T), np.tile(np.arange(T), 4),
+                       np.zeros((4 * T, 2)), np.ones(4 * T))
+    obs.frame[-3:] = 5  # frame 5 has the most observations: the next root
+    points = np.array([[0.0, 0.0, 1e-12]] * 4)
+    calls = []
+
+    def fake_positioning(R_in, K, obs_in, N, root, opts):
+        calls.append((root, np.isfinite(R_in).all(axis=(1, 2)).copy(), len(obs_in)))
+        t = np.zeros((T, 3))
+        if len(calls) == 1:  # root at 98 from five cameras on one point: collapsed
+            t[:] = -np.array([98.0, 0.0, 0.0])
+            t[root] = 0.0
+            return PositioningResult(t, points, np.zeros(len(obs_in)), np.ones(len(obs_in)))
+        t = -np.array([[0.1 * k, 0.0, 0.0] for k in range(T)])
+        t[~calls[-1][1]] = np.nan
+        t = t - t[root]
+        pts = np.array([[0.2, 0.0, 3.0]] * 4)
+        return PositioningResult(t, pts, np.zeros(len(obs_in)), np.ones(len(obs_in)))
+
+    monkeypatch.setattr(pipeline, "global_positioning", fake_positioning)
+    pos, R_used, obs_used = pipeline._position(R, np.eye(3), obs, 4, 0,
+                                               pipeline.GlobalPositioningOptions())
+    assert [c[0] for c in calls] == [0, 5]
+    assert calls[1][1].tolist() == [False, True, True, True, True, True]
+    assert not np.isfinite(R_used[0]).any() and (obs_used.frame != 0).all()
+    assert np.isfinite(pos.t[1:]).all()
