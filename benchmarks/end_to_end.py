@@ -173,6 +173,13 @@ def dynamic_recall(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarr
     return float(dyn[on].mean()) if on.any() else math.nan
 
 
+def _moved(moving_after_sfm: np.ndarray | None, num_tracks: int) -> np.ndarray:
+    """[num_tracks] bool: the tracks the SfM found moving (none when not given)."""
+    if moving_after_sfm is None:
+        return np.zeros(num_tracks, bool)
+    return np.asarray(moving_after_sfm, bool)
+
+
 def mask_rows(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
               masks: np.ndarray, moving_after_sfm: np.ndarray | None) -> dict[str, Any]:
     """A row's dynamic precision and recall against the masks, and the same for the
@@ -182,8 +189,7 @@ def mask_rows(tracks: np.ndarray, visible: np.ndarray, is_dynamic: np.ndarray,
     row["dyn_precision"], row["tracks_dynamic"] = dynamic_precision(tracks, visible,
                                                                     is_dynamic, masks)
     row["dyn_recall"] = dynamic_recall(tracks, visible, is_dynamic, masks)
-    moved = (np.zeros(len(is_dynamic), bool) if moving_after_sfm is None
-             else np.asarray(moving_after_sfm, bool))
+    moved = _moved(moving_after_sfm, len(is_dynamic))
     row["tracks_moving_after_sfm"] = int(moved.sum())
     seg = np.asarray(is_dynamic, bool) & ~moved
     row["dyn_precision_seg"] = dynamic_precision(tracks, visible, seg, masks)[0]
@@ -371,8 +377,7 @@ def save_tracks(path: Path, result, clip: ClipInput) -> None:
     probabilities and decisions, before the SfM's relabel; image size, fps, the GT
     trajectory's path) for `benchmarks/sfm_saved_tracks.py`."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    moved = (np.zeros(len(result.is_dynamic), bool) if result.moving_after_sfm is None
-             else np.asarray(result.moving_after_sfm, bool))
+    moved = _moved(result.moving_after_sfm, len(result.is_dynamic))
     dynamic = (result.dynamic if result.segmentation_dynamic is None
                else result.segmentation_dynamic)
     tmp = path.with_name(path.name + ".partial.npz")
@@ -412,8 +417,8 @@ def run_ours(variant: str, clip: ClipInput, threads: int | None = 1,
     row.update(status=result.status, time_s=dict(result.timings_s),
                focal_px=result.intrinsics[0],
                tracks_dynamic=int(result.is_dynamic.sum()), tracks=int(len(result.is_dynamic)),
-               tracks_moving_after_sfm=int(np.sum(result.moving_after_sfm))
-               if result.moving_after_sfm is not None else 0,
+               tracks_moving_after_sfm=int(_moved(result.moving_after_sfm,
+                                                  len(result.is_dynamic)).sum()),
                segmentation=result.info.get("segmentation"),
                sfm_time_s=result.info.get("sfm_timings_s"),
                depth_agreement=result.info.get("depth_agreement"))

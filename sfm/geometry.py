@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "posed_frames",
+    "segment_sum",
     "skew",
     "so3_exp",
     "so3_log",
@@ -180,6 +181,16 @@ def project_points(
     if k1:
         m = m * (1.0 + k1 * np.sum(m * m, axis=-1, keepdims=True))
     return normalized_to_pixels(m, K), z
+
+
+def segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of values [M, ...] by index [M] (in [0, n)) into [n, ...] float64."""
+    out = np.zeros((n,) + values.shape[1:])
+    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
+    acc = out.reshape(n, -1)
+    for k in range(flat.shape[1]):
+        acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
+    return out
 
 
 def camera_centers(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sfm.geometry import pixels_to_normalized
+from sfm.geometry import pixels_to_normalized, segment_sum
 from sfm.scene import Observations
 
 __all__ = ["GlobalPositioningOptions", "PositioningResult", "global_positioning",
@@ -72,16 +72,6 @@ class PositioningResult:
     points: np.ndarray
     error_px: np.ndarray
     weight: np.ndarray
-
-
-def _segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of values [M, ...] by index [M] into [n, ...]."""
-    out = np.zeros((n,) + values.shape[1:])
-    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
-    acc = out.reshape(n, -1)
-    for k in range(flat.shape[1]):
-        acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
-    return out
 
 
 def global_positioning(
@@ -158,11 +148,11 @@ def global_positioning(
     # without printing floating-point warnings at the user (clips/pillow.mp4).
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
         for it in range(opts.num_iterations):
-            V = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
+            V = segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", a, a), jj, n_pts)
             tr_V = np.trace(V, axis1=1, axis2=2)
             V += (1e-8 * np.maximum(tr_V, 1e-300))[:, None, None] * np.eye(3)
             W = s[:, None, None] * np.einsum("mki,mkj->mij", c, a)  # [M, 3(t), 3(X)]
-            U = _segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", c, c), fr, T)
+            U = segment_sum(s[:, None, None] * np.einsum("mki,mkj->mij", c, c), fr, T)
 
             L = np.linalg.cholesky(V)  # V = L L^T
             Linv = np.linalg.inv(L)
@@ -193,7 +183,7 @@ def global_positioning(
             evals, evecs = np.linalg.eigh(S)
             t = np.zeros((T, 3))
             t[frames_free] = evecs[:, 0].reshape(F, 3)
-            WtT = _segment_sum(np.einsum("mij,mi->mj", W[free], t[fr[free]]), jj[free], n_pts)
+            WtT = segment_sum(np.einsum("mij,mi->mj", W[free], t[fr[free]]), jj[free], n_pts)
             X = -np.einsum("nij,nj->ni", Vinv, WtT)
             z = np.einsum("mi,mi->m", Ro[:, 2], X[jj]) + t[fr, 2]
             if np.sum(np.sign(z)) < 0:  # the eigenvector's sign: points in front of the cameras
@@ -312,8 +302,8 @@ def resect_translations(R: np.ndarray, m: np.ndarray, frame: np.ndarray, X: np.n
     ok = counts >= 3
     tt = np.zeros((num_frames, 3))
     for _ in range(max(num_iterations, 1)):
-        A = _segment_sum(w[:, None, None] * np.einsum("mki,mkj->mij", c, c), frame, num_frames)
-        b = _segment_sum(w[:, None] * np.einsum("mki,mk->mi", c, rhs), frame, num_frames)
+        A = segment_sum(w[:, None, None] * np.einsum("mki,mkj->mij", c, c), frame, num_frames)
+        b = segment_sum(w[:, None] * np.einsum("mki,mk->mi", c, rhs), frame, num_frames)
         ok &= np.trace(A, axis1=1, axis2=2) > 0  # every observation lost (behind the camera)
         A[~ok] = np.eye(3)
         A += 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(3)

@@ -49,7 +49,7 @@ from sfm.bundle_adjustment import (
 from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError, SfmInputError
 from sfm.focal_hypotheses import alternative_focal, fit_errors_sq, hypothesis_scores
 from sfm.focal_search import FocalSearchOptions, search_focal
-from sfm.geometry import bearings_from_pixels, posed_frames, poses_from_rt
+from sfm.geometry import bearings_from_pixels, camera_centers, posed_frames, poses_from_rt
 from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, global_positioning
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.keyframes import KeyframeOptions, keyframe_indices, register_by_pnp
@@ -884,7 +884,7 @@ def _check_not_collapsed(cam_from_world: np.ndarray, points: np.ndarray) -> None
         return
     if len(points) == 0:
         raise SfmError("no static point survived triangulation: no trajectory is reported")
-    centres = -np.einsum("tji,tj->ti", cam_from_world[:, :3, :3], cam_from_world[:, :3, 3])
+    centres = camera_centers(cam_from_world[:, :3, :3], cam_from_world[:, :3, 3])
     spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).max())
     distance = float(np.median(np.linalg.norm(points - centres.mean(0), axis=1)))
     if not spread > COLLAPSE_RATIO * distance:
@@ -952,7 +952,7 @@ def _isolated_frames(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     out = np.zeros(len(t), bool)
     if posed.sum() < 3:
         return out
-    centres = -np.einsum("tji,tj->ti", R[posed], t[posed])
+    centres = camera_centers(R[posed], t[posed])
     dist = np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
     typical = float(np.median(dist))
     out[np.flatnonzero(posed)] = dist > ISOLATION_FACTOR * typical if typical > 0 else dist > 0
@@ -975,7 +975,7 @@ def _check_positioning(R: np.ndarray, t: np.ndarray, points: np.ndarray,
     ok = posed[obs.frame] & np.isfinite(points[obs.track]).all(axis=1)
     if posed.sum() < 2 or not ok.any():
         return  # nothing positioned: the caller says so
-    centres = -np.einsum("tji,tj->ti", R[posed], t[posed])
+    centres = camera_centers(R[posed], t[posed])
     extent = float(np.ptp(centres, axis=0).max())
     xc = np.einsum("mij,mj->mi", R[obs.frame[ok]], points[obs.track[ok]]) + t[obs.frame[ok]]
     depth = float(np.median(np.abs(xc[:, 2])))

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sfm.geometry import bearings_from_pixels, rt_from_poses
+from sfm.geometry import bearings_from_pixels, rt_from_poses, segment_sum
 from sfm.scene import Observations
 from sfm.track_filters import image_neighbours, noise_sigma_px
-from sfm.triangulation import _segment_sum, refine_points, reprojection_errors, triangulate_dlt
+from sfm.triangulation import refine_points, reprojection_errors, triangulate_dlt
 
 __all__ = ["UnexplainedTrackOptions", "track_fit_errors", "unexplained_tracks"]
 
@@ -97,7 +97,7 @@ def track_fit_errors(tracks: np.ndarray, visible: np.ndarray, cam_from_world: np
     # the point at infinity: the mean world direction of the track's rays (the
     # least-squares direction would be better only where the track fits poorly anyway)
     rays = np.einsum("mji,mj->mi", R[obs.frame], bearings_from_pixels(obs.xy, K))
-    direction = _segment_sum(rays, obs.track, N)
+    direction = segment_sum(rays, obs.track, N)
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
     far, _ = reprojection_errors(R, np.zeros_like(t), K, obs, direction, k1)
     fit = np.fmin(_track_medians(err, obs.track, N, min_views),

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sfm.geometry import camera_centers, pixels_to_normalized, posed_frames
+from sfm.geometry import camera_centers, pixels_to_normalized, posed_frames, segment_sum
 from sfm.scene import Observations
 
 __all__ = [
@@ -65,15 +65,6 @@ class TriangulationResult:
     tri_angle_deg: np.ndarray
 
 
-def _segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
-    out = np.zeros((n,) + values.shape[1:])
-    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
-    acc = out.reshape(n, -1)
-    for k in range(flat.shape[1]):
-        acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
-    return out
-
-
 def triangulate_dlt(
     R: np.ndarray, t: np.ndarray, K: np.ndarray, obs: Observations, num_tracks: int,
     weights: np.ndarray | None = None,
@@ -96,7 +87,7 @@ def triangulate_dlt(
     r1 = m[:, :1] * P[:, 2] - P[:, 0]
     r2 = m[:, 1:] * P[:, 2] - P[:, 1]
     AtA = w[:, None, None] * (r1[:, :, None] * r1[:, None, :] + r2[:, :, None] * r2[:, None, :])
-    A = _segment_sum(AtA, obs.track, num_tracks)
+    A = segment_sum(AtA, obs.track, num_tracks)
     count = np.bincount(obs.track, weights=(w > 0).astype(np.float64), minlength=num_tracks)
     ok = count >= 2
     X = np.full((num_tracks, 3), np.nan)
@@ -168,8 +159,8 @@ def refine_points(
         J_cam[:, 1, 2] = -fy * x_cam[:, 1] / zs**2
         J = J_cam @ Ro  # [M, 2, 3]
         ww = np.where(good, w, 0.0)
-        H = _segment_sum(ww[:, None, None] * np.einsum("mki,mkj->mij", J, J), obs.track, n)
-        g = _segment_sum(ww[:, None] * np.einsum("mki,mk->mi", J, np.nan_to_num(r)), obs.track, n)
+        H = segment_sum(ww[:, None, None] * np.einsum("mki,mkj->mij", J, J), obs.track, n)
+        g = segment_sum(ww[:, None] * np.einsum("mki,mk->mi", J, np.nan_to_num(r)), obs.track, n)
         ok = np.isfinite(X).all(axis=1) & np.isfinite(H).all(axis=(1, 2))
         ok[ok] &= np.linalg.det(H[ok]) > 1e-300
         trace = np.trace(H, axis1=1, axis2=2)
@@ -198,7 +189,7 @@ def triangulation_angles_deg(
     c = camera_centers(R, t)[obs.frame[keep]]
     u = c - X[tr]
     u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
-    mean = _segment_sum(u, tr, n)
+    mean = segment_sum(u, tr, n)
     mean = mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
 
     def farthest_from(ref: np.ndarray) -> np.ndarray:

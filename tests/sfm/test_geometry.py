@@ -94,3 +94,13 @@ def test_posed_frames_needs_a_whole_pose():
     R[1, 2, 0] = np.nan  # a rotation with a hole
     t[2, 1] = np.nan  # a translation with a hole
     assert posed_frames(R, t).tolist() == [True, False, False]
+
+
+def test_segment_sum_adds_rows_by_index():
+    from sfm.geometry import segment_sum
+
+    values = np.arange(12.0).reshape(4, 3)
+    out = segment_sum(values, np.array([2, 0, 2, 2]), 4)
+    np.testing.assert_array_equal(out, [values[1], np.zeros(3), values[[0, 2, 3]].sum(0),
+                                        np.zeros(3)])
+    assert segment_sum(np.zeros((0, 3, 3)), np.zeros(0, np.int64), 2).shape == (2, 3, 3)
