@@ -19,6 +19,10 @@ Metrics (`metrics.depth`): AbsRel and delta < 1.25 after per-frame least-squares
 shift alignment in inverse depth ("per-frame"), and after ONE scale for the whole clip
 (median of gt / prediction over all its frames; "per-video"), which counts flicker, on all
 pixels and on the static pixels only (ground-truth mover masks: what SfM and fusion use).
+"Movers" (`metrics.depth.transferred_errors`): the per-frame alignment fitted on the static
+pixels only and scored on the mover pixels (frames with at least 20 of each), as the fusion
+aligns its depth to the static SfM points and converts the movers' depth with that fit;
+log bias = the median log(aligned / gt) there (> 0: movers put too far).
 """
 
 from __future__ import annotations
@@ -42,10 +46,18 @@ from tqdm import tqdm  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import BenchmarkError, format_table, run_info, write_json  # noqa: E402
-from metrics.depth import abs_rel, align_prediction, delta1, depth_errors  # noqa: E402
+from metrics.depth import (  # noqa: E402
+    abs_rel,
+    align_prediction,
+    delta1,
+    depth_errors,
+    transferred_errors,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("builtin", "builtin + consistent", "constant", "planar prior")
+SCORES = ("abs_rel", "delta1", "video_abs_rel", "video_delta1", "static_video_abs_rel",
+          "static_video_delta1", "mover_abs_rel", "mover_delta1", "mover_log_bias")
 
 
 def export_depth(checkpoint: Path, folder: Path) -> None:
@@ -93,15 +105,19 @@ def evaluate_clip(clip: dict, provider) -> tuple[dict[str, dict], list[float]]:
     rows = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
     planar = np.broadcast_to(1.0 / (rows + 0.1 * H), (T, H, W))  # depth of a plane: 1 / row
     constant = np.ones((T, H, W))
+    movers = clip["masks"].astype(bool)
     out = {}
     for name, pred in zip(METHODS, (builtin, consistent, constant, planar), strict=True):
         per_frame = depth_errors(pred, gt)
         per_video = video_errors(pred, gt)
-        static = video_errors(pred, gt, ~clip["masks"].astype(bool))
+        static = video_errors(pred, gt, ~movers)
+        moving = transferred_errors(pred, gt, ~movers, movers)
         out[name] = {"abs_rel": per_frame["abs_rel"], "delta1": per_frame["delta1"],
                      "video_abs_rel": per_video["abs_rel"], "video_delta1": per_video["delta1"],
                      "static_video_abs_rel": static["abs_rel"],
-                     "static_video_delta1": static["delta1"]}
+                     "static_video_delta1": static["delta1"],
+                     "mover_abs_rel": moving["abs_rel"], "mover_delta1": moving["delta1"],
+                     "mover_log_bias": moving["log_bias"], "mover_frames": moving["frames"]}
     return out, times
 
 
@@ -140,9 +156,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name in METHODS:
         row = {"method": name}
-        for key in ("abs_rel", "delta1", "video_abs_rel", "video_delta1", "static_video_abs_rel",
-                    "static_video_delta1"):
-            row[key] = float(np.mean([c[name][key] for c in per_clip]))
+        for key in SCORES:  # the mover scores over the clips with movers (NaN elsewhere)
+            values = [c[name][key] for c in per_clip if np.isfinite(c[name][key])]
+            row[key] = float(np.mean(values)) if values else float("nan")
+        row["clips_with_movers"] = sum(c[name]["mover_frames"] > 0 for c in per_clip)
         rows.append(row)
     ms = 1000 * float(np.median(times[1:] if len(times) > 1 else times))
     columns = [("method", "method", ""), ("abs_rel", "AbsRel (per-frame)", ".3f"),
@@ -150,7 +167,10 @@ def main(argv: list[str] | None = None) -> int:
                                                          ".3f"),
                ("video_delta1", "delta1 (per-video)", ".3f"),
                ("static_video_abs_rel", "AbsRel (per-video, static px)", ".3f"),
-               ("static_video_delta1", "delta1 (per-video, static px)", ".3f")]
+               ("static_video_delta1", "delta1 (per-video, static px)", ".3f"),
+               ("mover_abs_rel", "AbsRel (movers, static fit)", ".3f"),
+               ("mover_delta1", "delta1 (movers)", ".3f"),
+               ("mover_log_bias", "log bias (movers)", "+.2f")]
     print(f"{len(per_clip)} clips x {clip['frames'].shape[0]} frames "
           f"({clip['frames'].shape[2]}x{clip['frames'].shape[1]}); built-in ONNX at 1 thread: "
           f"{ms:.1f} ms/frame (median, incl. resize and conversion)")

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ALIGN_MODES", "align_prediction", "abs_rel", "delta1", "depth_errors"]
+__all__ = ["ALIGN_MODES", "align_prediction", "abs_rel", "delta1", "depth_errors",
+           "transferred_errors"]
 
 ALIGN_MODES = ("inverse_depth", "scale", "none")
 
@@ -89,3 +90,33 @@ def depth_errors(pred_depth: np.ndarray, gt_depth: np.ndarray, align: str = "inv
         rels.append(abs_rel(aligned, g, ok))
         d1s.append(delta1(aligned, g, ok))
     return {"abs_rel": float(np.mean(rels)), "delta1": float(np.mean(d1s))}
+
+
+def transferred_errors(pred_depth: np.ndarray, gt_depth: np.ndarray, fit_on: np.ndarray,
+                       score_on: np.ndarray, align: str = "inverse_depth",
+                       min_pixels: int = 20) -> dict[str, float]:
+    """Errors where the alignment was not fitted: per frame, the prediction aligned on the
+    fit_on pixels (e.g. static ones, as SfM points align the depth in fusion) and scored on
+    the score_on pixels (e.g. movers), averaged over frames with min_pixels of each.
+
+    pred_depth, gt_depth: [T, H, W] depths; fit_on, score_on: [T, H, W] bool.
+    Returns {"abs_rel", "delta1", "log_bias" (median log(aligned / gt): > 0 = too far),
+    "frames"}; NaN scores when no frame qualifies.
+    """
+    _check(pred_depth, gt_depth)
+    rels, d1s, biases = [], [], []
+    for t in range(len(pred_depth)):
+        g = gt_depth[t].astype(np.float64)
+        good = np.isfinite(g) & (g > 0) & np.isfinite(pred_depth[t]) & (pred_depth[t] > 0)
+        fit, score = good & fit_on[t], good & score_on[t]
+        if fit.sum() < min_pixels or score.sum() < min_pixels:
+            continue
+        aligned = align_prediction(pred_depth[t], g, fit, align)
+        rels.append(abs_rel(aligned, g, score))
+        d1s.append(delta1(aligned, g, score))
+        biases.append(float(np.median(np.log(np.maximum(aligned[score], 1e-12) / g[score]))))
+    if not rels:
+        nan = float("nan")
+        return {"abs_rel": nan, "delta1": nan, "log_bias": nan, "frames": 0}
+    return {"abs_rel": float(np.mean(rels)), "delta1": float(np.mean(d1s)),
+            "log_bias": float(np.median(biases)), "frames": len(rels)}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from metrics.depth import abs_rel, align_prediction, delta1, depth_errors
+from metrics.depth import abs_rel, align_prediction, delta1, depth_errors, transferred_errors
 
 
 def _gt(H=12, W=16, seed=0):
@@ -45,6 +45,30 @@ def test_invalid_pixels_are_ignored():
     valid = np.ones_like(gt, bool)
     valid[:2] = False
     assert depth_errors(pred, gt, valid=valid)["delta1"] == pytest.approx(1.0)
+
+
+def test_transferred_errors_closed_form():
+    # static pixels exact up to scale, movers twice as far: the static fit carries the scale
+    # over, so the movers come out exactly 2x too far (AbsRel 1, delta1 0, bias log 2)
+    T, H, W = 3, 12, 16
+    gt = np.stack([_gt(H, W, seed=s) for s in range(T)])
+    movers = np.zeros((T, H, W), bool)
+    movers[:, 4:8, 5:10] = True
+    gt[movers] = np.clip(gt[movers], 1.0, 10.0)  # 2x stays below the static max (clamp)
+    pred = 0.5 * np.where(movers, 2.0 * gt, gt)
+    static = ~movers
+    movers[2, 4:8, 5:10] = False
+    movers[2, 0, 0] = True  # one mover pixel: frame 2 does not qualify
+    out = transferred_errors(pred, gt, static, movers)
+    assert out["frames"] == 2
+    assert out["abs_rel"] == pytest.approx(1.0)
+    assert out["delta1"] == 0.0
+    assert out["log_bias"] == pytest.approx(np.log(2.0))
+    same = transferred_errors(pred, gt, static, static)
+    assert same["frames"] == 3 and same["abs_rel"] == pytest.approx(0.0, abs=1e-9)
+    assert same["log_bias"] == pytest.approx(0.0, abs=1e-9)
+    none = transferred_errors(pred, gt, static, np.zeros_like(movers))
+    assert none["frames"] == 0 and np.isnan(none["abs_rel"])
 
 
 def test_errors():
