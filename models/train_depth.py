@@ -1,7 +1,8 @@
 """Training of the built-in depth network (`models.depth.DepthNet`) on cached generator clips.
 
     python -m models.train_depth --out runs/depth_v1 [--resume] [--threads 1]
-        [--device cpu|cuda] [--steps N]
+        [--device cpu|cuda] [--steps N] [--init-from models/checkpoints/depth.pt]
+        [--mover-weight W] [--lr LR] [--max-minutes M]
 
 Data: frames and z-depth of the clips in ``cache_dir`` (clips cached with ``--geometry``),
 re-listed as the cache grows; evaluation clips (``val_dir``) are only validated on.
@@ -9,7 +10,12 @@ Augmentations: horizontal flip, random zoom crop, colour jitter, noise.
 Loss (on log-depth): shift-invariant L1 (the residual minus its per-image median, i.e. depth
 up to scale; optionally the largest ``trim`` fraction dropped, as MiDaS does for noisy
 labels: off by default, the generator's depth is exact and trimming hid the far backdrop) plus
-``grad_weight`` x multi-scale gradient matching of the residual.
+``grad_weight`` x multi-scale gradient matching of the residual. ``mover_weight`` weighs the
+L1 on the pixels of moving objects (the cache's mover masks) against the static ones: the
+fusion converts the movers' depth with the static pixels' fit, so their offset from the
+static scene is what counts there, and at 3-15 % of the pixels they barely move an
+unweighted loss. ``init_from`` starts from saved weights (a fine-tune, fresh optimizer and
+schedule); ``max_minutes`` stops training after that much wall time (a CPU budget).
 
 Writes ``config.json``, ``log.jsonl`` (train rows; ``"kind": "val"`` rows with AbsRel and
 delta1 after per-frame inverse-depth scale/shift alignment, see `metrics.depth`),
@@ -60,6 +66,9 @@ class DepthTrainConfig:
     grad_weight: float = 0.5
     grad_scales: int = 4
     trim: float = 0.0  # exact ground truth: trimming (MiDaS, noisy labels) drops the far dome
+    mover_weight: float = 1.0
+    init_from: str = ""  # weights (`models.depth.save_depth_model`) to fine-tune from
+    max_minutes: float = 0.0  # 0: no time limit
     seed: int = 0
     device: str = "cpu"
     threads: int = 1
@@ -105,9 +114,12 @@ def _gradient_loss(residual: torch.Tensor, valid: torch.Tensor, scales: int) -> 
 
 
 def depth_loss(pred_log: torch.Tensor, gt_depth: torch.Tensor, trim: float = 0.0,
-               grad_weight: float = 0.5, grad_scales: int = 4) -> dict[str, torch.Tensor]:
+               grad_weight: float = 0.5, grad_scales: int = 4,
+               weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Shift-invariant log-depth loss. pred_log [B, H, W] log-depth, gt_depth [B, H, W] metres
-    (non-finite or <= 0 = invalid) -> {"total", "ssi", "grad"} scalars."""
+    (non-finite or <= 0 = invalid), weight [B, H, W] >= 0 per-pixel weights of the L1 term
+    (None: ones; the per-image shift stays the unweighted median) -> {"total", "ssi",
+    "grad"} scalars."""
     valid = torch.isfinite(gt_depth) & (gt_depth > 0)
     gt_log = torch.log(torch.where(valid, gt_depth, torch.ones_like(gt_depth)))
     r = pred_log - gt_log  # [B, H, W]
@@ -121,29 +133,35 @@ def depth_loss(pred_log: torch.Tensor, gt_depth: torch.Tensor, trim: float = 0.0
     err = torch.where(vflat, err, torch.full_like(err, -big))
     n = vflat.sum(1)  # [B]
     keep = (n.float() * (1 - trim)).long().clamp_min(1)
-    top = err.sort(1).values  # ascending; invalid first (as -big)
+    top, order = err.sort(1)  # ascending; invalid first (as -big)
     idx = torch.arange(err.shape[1], device=err.device)[None]
     lo = (err.shape[1] - n)[:, None]
-    use = (idx >= lo) & (idx < lo + keep[:, None])
-    ssi = (top * use).sum() / use.sum().clamp_min(1)
+    use = ((idx >= lo) & (idx < lo + keep[:, None])).to(r.dtype)
+    if weight is not None:
+        use = use * weight.reshape(B, -1).to(r.dtype).gather(1, order)
+    ssi = (top * use).sum() / use.sum().clamp_min(1e-12)
     grad = _gradient_loss(r, valid, grad_scales)
     return dict(total=ssi + grad_weight * grad, ssi=ssi, grad=grad)
 
 
 def augment_batch(frames: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
-                  cfg: DepthTrainConfig) -> tuple[np.ndarray, np.ndarray]:
-    """frames [B, H, W, 3] uint8, depth [B, H, W] -> (images [B, 3, H, W] float32 in [0, 1],
-    depth [B, H, W] float32), with flips, zoom crops, colour jitter and noise."""
+                  cfg: DepthTrainConfig, masks: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """frames [B, H, W, 3] uint8, depth [B, H, W], masks [B, H, W] bool (movers; None: none)
+    -> (images [B, 3, H, W] float32 in [0, 1], depth [B, H, W] float32, masks [B, H, W]
+    bool), with flips, zoom crops, colour jitter and noise (masks cropped as the depth)."""
     import cv2
 
     B, H, W = depth.shape
     imgs = np.empty((B, H, W, 3), np.float32)
     deps = np.empty((B, H, W), np.float32)
+    moving = np.zeros((B, H, W), bool)
     for b in range(B):
         img = frames[b].astype(np.float32) / 255.0
         d = depth[b].astype(np.float32)
+        m = np.zeros((H, W), np.uint8) if masks is None else masks[b].astype(np.uint8)
         if rng.random() < cfg.flip_prob:
-            img, d = img[:, ::-1], d[:, ::-1]
+            img, d, m = img[:, ::-1], d[:, ::-1], m[:, ::-1]
         if rng.random() < cfg.zoom_prob:
             f = rng.uniform(cfg.zoom_min, 1.0)
             h, w = int(round(H * f)), int(round(W * f))
@@ -151,6 +169,8 @@ def augment_batch(frames: np.ndarray, depth: np.ndarray, rng: np.random.Generato
             img = cv2.resize(np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), (W, H),
                              interpolation=cv2.INTER_LINEAR)
             d = cv2.resize(np.ascontiguousarray(d[y0:y0 + h, x0:x0 + w]), (W, H),
+                           interpolation=cv2.INTER_NEAREST)
+            m = cv2.resize(np.ascontiguousarray(m[y0:y0 + h, x0:x0 + w]), (W, H),
                            interpolation=cv2.INTER_NEAREST)
         if cfg.jitter > 0:
             j = cfg.jitter
@@ -165,7 +185,8 @@ def augment_batch(frames: np.ndarray, depth: np.ndarray, rng: np.random.Generato
             img = img + rng.normal(0, cfg.noise_sigma, img.shape)
         imgs[b] = np.clip(img, 0, 1)
         deps[b] = d
-    return np.ascontiguousarray(imgs.transpose(0, 3, 1, 2)), deps
+        moving[b] = m > 0
+    return np.ascontiguousarray(imgs.transpose(0, 3, 1, 2)), deps, moving
 
 
 def validate_depth(model: DepthNet, clips: list[dict], frames: int) -> dict[str, float]:
@@ -212,7 +233,8 @@ def _save(path: Path, model, optimizer, scheduler, step: int, rng, cfg, best: fl
 def _load_train_clip(path: Path, keep: int) -> dict[str, np.ndarray]:
     clip = load_cached_clip(path)
     idx = np.linspace(0, len(clip["frames"]) - 1, keep).round().astype(int)
-    return dict(frames=clip["frames"][idx], depth=clip["depth"][idx])
+    return dict(frames=clip["frames"][idx], depth=clip["depth"][idx],
+                masks=clip["masks"][idx].astype(bool))
 
 
 def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
@@ -241,6 +263,14 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
         step, best = int(state["step"]), float(state["best_abs_rel"])
         rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
+    elif cfg.init_from:
+        from .depth import load_depth_model
+
+        init = load_depth_model(cfg.init_from)
+        if asdict(init.config) != asdict(cfg.model):
+            raise ValueError(f"{cfg.init_from}: its network config differs from this run's")
+        model.load_state_dict(init.state_dict())
+        log.info("fine-tuning from %s", cfg.init_from)
     val_clips = [load_cached_clip(p) for p in list_cache(cfg.val_dir)[:cfg.val_clips]]
     loaded: dict[Path, dict] = {}
     paths: list[Path] = []
@@ -253,13 +283,14 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     bar = tqdm(total=cfg.steps, initial=step, desc="train depth", mininterval=30)
     sums: dict[str, float] = {}
     count = 0
-    while step < cfg.steps and not stop.requested:
+    budget_end = t_start + 60 * cfg.max_minutes if cfg.max_minutes > 0 else math.inf
+    while step < cfg.steps and not stop.requested and time.time() < budget_end:
         if not paths or step % cfg.rescan_every == 0:
             paths = [p for p in list_cache(cfg.cache_dir) if p.exists()]
             if not paths:
                 raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
         t0 = time.time()
-        frames, depths = [], []
+        frames, depths, masks = [], [], []
         for _ in range(cfg.batch_size):
             path = paths[int(rng.integers(len(paths)))]
             if path not in loaded:
@@ -268,10 +299,16 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
             t = int(rng.integers(len(clip["frames"])))
             frames.append(clip["frames"][t])
             depths.append(clip["depth"][t])
-        imgs, deps = augment_batch(np.stack(frames), np.stack(depths), rng, cfg)
+            masks.append(clip["masks"][t])
+        imgs, deps, moving = augment_batch(np.stack(frames), np.stack(depths), rng, cfg,
+                                           np.stack(masks))
         pred = model(torch.from_numpy(imgs).to(device))
+        weight = None
+        if cfg.mover_weight != 1.0:
+            weight = torch.from_numpy(1.0 + (cfg.mover_weight - 1.0) * moving.astype(np.float32))
+            weight = weight.to(device)
         losses = depth_loss(pred, torch.from_numpy(deps).to(device), cfg.trim, cfg.grad_weight,
-                            cfg.grad_scales)
+                            cfg.grad_scales, weight)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -323,13 +360,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", choices=("cpu", "cuda"))
     parser.add_argument("--threads", type=int)
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--init-from", help="fine-tune from these weights (a new run)")
+    parser.add_argument("--mover-weight", type=float, help="L1 weight of mover pixels")
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--warmup-steps", type=int)
+    parser.add_argument("--max-minutes", type=float, help="stop after this much wall time")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     stored = Path(args.out) / "config.json"
     cfg = (_config_from_dict(json.loads(stored.read_text())) if args.resume and stored.exists()
            else DepthTrainConfig())
     overrides = {k: v for k, v in (("steps", args.steps), ("device", args.device),
-                                   ("threads", args.threads)) if v is not None}
+                                   ("threads", args.threads), ("init_from", args.init_from),
+                                   ("mover_weight", args.mover_weight), ("lr", args.lr),
+                                   ("warmup_steps", args.warmup_steps),
+                                   ("max_minutes", args.max_minutes)) if v is not None}
     cfg = replace(cfg, out=args.out, **overrides)
     train(cfg, resume=args.resume)
     return 0

@@ -2,6 +2,7 @@
 
 import json
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -54,6 +55,22 @@ def test_loss_is_scale_invariant_in_depth_and_zero_at_truth():
     assert float(depth_loss(wrong, bad)["total"]) < 1e-5
 
 
+def test_mover_weight_scales_the_l1_of_mover_pixels():
+    _, depth = _scene()
+    pred = torch.log(depth).clone()
+    movers = torch.zeros_like(depth, dtype=torch.bool)
+    movers[:, :, :8] = True  # a minority: the per-image median stays a static pixel's
+    pred[movers] += 0.5  # movers 0.5 too far in log-depth, the rest exact
+    frac = float(movers.float().mean())
+    plain = depth_loss(pred, depth, grad_weight=0.0)["ssi"]
+    assert float(plain) == pytest.approx(0.5 * frac, rel=1e-5)
+    w = 1.0 + 3.0 * movers.float()
+    weighted = depth_loss(pred, depth, grad_weight=0.0, weight=w)["ssi"]
+    assert float(weighted) == pytest.approx(0.5 * 4 * frac / (1 + 3 * frac), rel=1e-5)
+    ones = depth_loss(pred, depth, grad_weight=0.0, weight=torch.ones_like(depth))["ssi"]
+    assert float(ones) == pytest.approx(float(plain), rel=1e-6)
+
+
 def test_overfit_one_batch():
     torch.manual_seed(0)
     model = DepthNet(TINY)
@@ -74,9 +91,16 @@ def test_augment_batch_shapes_and_flip_consistency():
     frames = rng.integers(0, 255, (3, 32, 64, 3), dtype=np.uint8)
     depth = np.tile(np.arange(64, dtype=np.float32)[None, None] + 1, (3, 32, 1))
     cfg = DepthTrainConfig(flip_prob=1.0, zoom_prob=0.0, jitter=0.0, noise_sigma=0.0)
-    img, d = augment_batch(frames, depth, rng, cfg)
-    assert img.shape == (3, 3, 32, 64) and d.shape == (3, 32, 64)
+    masks = np.zeros((3, 32, 64), bool)
+    masks[:, :, :10] = True
+    img, d, m = augment_batch(frames, depth, rng, cfg, masks)
+    assert img.shape == (3, 3, 32, 64) and d.shape == (3, 32, 64) and m.dtype == bool
     np.testing.assert_allclose(d[0, 0], depth[0, 0, ::-1])
+    np.testing.assert_array_equal(m[0, 0], masks[0, 0, ::-1])  # flipped with the depth
+    zoomed = replace(cfg, flip_prob=0.0, zoom_prob=1.0)
+    _, d, m = augment_batch(frames, depth, rng, zoomed, masks)
+    np.testing.assert_array_equal(m, d <= 10)  # cropped with the depth (its column index + 1)
+    assert not augment_batch(frames, depth, rng, cfg)[2].any()  # no masks: no movers
     np.testing.assert_allclose(img[0, :, :, 0], frames[0, :, -1].T / 255.0, atol=1e-6)
 
 
@@ -143,9 +167,21 @@ def test_train_runs_logs_and_resumes(tiny_cache, tmp_path):
     assert [r["step"] for r in val] == [2, 4]
     assert all(0 <= r["delta1"] <= 1 and r["abs_rel"] >= 0 for r in val)
     assert load_depth_model(weights).config == TINY
-    from dataclasses import replace
+
     state_before = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     assert state_before["step"] == 4
     train(replace(cfg, steps=6), resume=True)
     state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     assert state["step"] == 6
+    # a fine-tune: a new run from the saved weights, movers weighted
+    tuned = replace(cfg, out=str(tmp_path / "tune"), steps=2, init_from=str(weights),
+                    mover_weight=5.0)
+    start = load_depth_model(weights).state_dict()
+    train(replace(tuned, steps=0))  # no step taken: the weights are the ones started from
+    same = load_depth_model(tmp_path / "tune" / "checkpoints" / "weights.pt").state_dict()
+    assert all(torch.equal(start[k], same[k]) for k in start)
+    train(replace(tuned, out=str(tmp_path / "tune2")))
+    assert torch.load(tmp_path / "tune2" / "checkpoints" / "last.pt",
+                      weights_only=False)["step"] == 2
+    with pytest.raises(ValueError, match="network config differs"):
+        train(replace(tuned, out=str(tmp_path / "tune3"), model=DepthNetConfig()))
