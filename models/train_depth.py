@@ -13,7 +13,7 @@ labels: off by default, the generator's depth is exact and trimming hid the far 
 ``grad_weight`` x multi-scale gradient matching of the residual. ``mover_weight`` weighs the
 L1 on the pixels of moving objects (the cache's mover masks) against the static ones: the
 fusion converts the movers' depth with the static pixels' fit, so their offset from the
-static scene is what counts there, and at 3-15 % of the pixels they barely move an
+static scene is what counts there, and at a few per cent of the pixels they barely move an
 unweighted loss. ``init_from`` starts from saved weights (a fine-tune, fresh optimizer and
 schedule); ``max_minutes`` stops training after that much wall time (a CPU budget).
 
