@@ -2,7 +2,7 @@
 
     python -m models.train_depth --out runs/depth_v1 [--resume] [--threads 1]
         [--device cpu|cuda] [--steps N] [--init-from models/checkpoints/depth.pt]
-        [--mover-weight W] [--lr LR] [--max-minutes M]
+        [--mover-weight W] [--lr LR] [--warmup-steps N] [--max-minutes M]
 
 Data: frames and z-depth of the clips in ``cache_dir`` (clips cached with ``--geometry``),
 re-listed as the cache grows; evaluation clips (``val_dir``) are only validated on.
