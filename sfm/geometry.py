@@ -185,12 +185,13 @@ def project_points(
 
 def segment_sum(values: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
     """Sum rows of values [M, ...] by index [M] (in [0, n)) into [n, ...] float64."""
-    out = np.zeros((n,) + values.shape[1:])
-    flat = values.reshape(values.shape[0], int(np.prod(values.shape[1:])))  # M may be 0
-    acc = out.reshape(n, -1)
-    for k in range(flat.shape[1]):
-        acc[:, k] = np.bincount(index, weights=flat[:, k], minlength=n)
-    return out
+    shape = values.shape[1:]
+    width = int(np.prod(shape))
+    flat = values.reshape(values.shape[0], width)  # M may be 0
+    # one bincount over (row, entry) keys, not one per entry: each sum still adds its rows
+    # in index order
+    keys = (np.asarray(index)[:, None] * width + np.arange(width)).ravel()
+    return np.bincount(keys, weights=flat.ravel(), minlength=n * width).reshape((n,) + shape)
 
 
 def camera_centers(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -35,6 +35,8 @@ import scipy.linalg
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import LinearOperator
 
+from sfm.geometry import segment_sum
+
 __all__ = ["SchurPreconditioner", "ColumnSplit", "ObservationBlocks", "point_blocks",
            "block_inverse_sqrt", "reduced_camera_system"]
 
@@ -232,7 +234,7 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     F, P = b.num_frames, b.num_points
     nc = c * F + k
     free = b.frame >= 0
-    Hpp = _sum_by(b.point, _row_products(b.pt, b.pt), P)  # [P, 3, 3]
+    Hpp = segment_sum(_row_products(b.pt, b.pt), b.point, P)  # [P, 3, 3]
     Q, Hpp_inv = block_inverse_sqrt(Hpp, point_floor)
     # H_pc dense, with c spare columns at the end that take the held frame's products
     # (scattering every observation is cheaper than selecting the free ones first)
@@ -241,7 +243,7 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     B[b.point[:, None, None], np.arange(3)[None, :, None], cols[:, None, :]] = (
         _row_products(b.pt, b.cam))
     if k:
-        B[:, :, c * F:nc] = _sum_by(b.point, _row_products(b.pt, b.intr), P)
+        B[:, :, c * F:nc] = segment_sum(_row_products(b.pt, b.intr), b.point, P)
     B = B[:, :, :nc]
     W = Q @ B  # [P, 3, nc]; S's point term is W^T W
     S = np.zeros((nc, nc))
@@ -275,15 +277,6 @@ def _gram_by_frame(A: np.ndarray, frame: np.ndarray, F: int) -> np.ndarray:
         block = rows[cuts[f]:cuts[f + 1]]
         out[f] = block.T @ block
     return out
-
-
-def _sum_by(group: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """[n, ...] sums of values [M, ...] over equal group [M] (one bincount, not np.add.at)."""
-    flat = values.reshape(len(group), -1)
-    width = flat.shape[1]
-    index = (group[:, None] * width + np.arange(width)).ravel()
-    return np.bincount(index, weights=flat.ravel(), minlength=n * width).reshape(
-        (n,) + values.shape[1:])
 
 
 def _factor_reduced_system(S: np.ndarray, damping: float) -> np.ndarray:
