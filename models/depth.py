@@ -18,13 +18,15 @@ matching of the log-depth residual.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .checkpoint_io import load_weights, save_weights
 
 __all__ = ["DepthNetConfig", "DepthNet", "DEFAULT_DEPTH_CHECKPOINT", "INPUT_SIZE",
            "save_depth_model", "load_depth_model", "predict_log_depth", "predict_depth",
@@ -113,23 +115,12 @@ class DepthNet(nn.Module):
 
 def save_depth_model(model: DepthNet, path: str | Path, **extra) -> None:
     """Write the weights and config (no optimizer) to path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(dict(config=asdict(model.config), model=model.state_dict(), **extra), path)
-
-
-def _config_from_dict(data: dict) -> DepthNetConfig:
-    names = {f.name for f in fields(DepthNetConfig)}
-    return DepthNetConfig(**{k: tuple(v) if isinstance(v, list) else v
-                             for k, v in data.items() if k in names})
+    save_weights(model, path, **extra)
 
 
 def load_depth_model(path: str | Path = DEFAULT_DEPTH_CHECKPOINT) -> DepthNet:
     """The depth network saved at path (`save_depth_model` file or training checkpoint), eval."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    model = DepthNet(_config_from_dict(state["config"]))
-    model.load_state_dict(state["model"])
-    return model.eval()
+    return load_weights(path, DepthNet, DepthNetConfig)
 
 
 def _to_input(frames: np.ndarray, size: tuple[int, int]) -> Tensor:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import torch
 
 from runtime.windows import TrackResult, track_video
 
+from .checkpoint_io import dataclass_from_dict, load_weights, save_weights
 from .tracker import DatapTracker, TrackerConfig
 
 __all__ = ["DEFAULT_CHECKPOINT", "TorchBackend", "load_tracker", "save_tracker", "predict_tracks",
@@ -29,24 +29,17 @@ def checkpoint_tag(path: str | Path = DEFAULT_CHECKPOINT) -> str:
 
 def save_tracker(model: DatapTracker, path: str | Path, **extra) -> None:
     """Write the weights and config (no optimizer) to path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(dict(config=asdict(model.config), model=model.state_dict(), **extra), path)
+    save_weights(model, path, **extra)
 
 
 def config_from_dict(data: dict) -> TrackerConfig:
     """A TrackerConfig from a dict (unknown keys ignored, lists made tuples)."""
-    names = {f.name for f in fields(TrackerConfig)}
-    return TrackerConfig(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in data.items() if k in names})
+    return dataclass_from_dict(TrackerConfig, data)
 
 
 def load_tracker(path: str | Path = DEFAULT_CHECKPOINT) -> DatapTracker:
     """The tracker saved at path (a `save_tracker` file or a training checkpoint), in eval mode."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    model = DatapTracker(config_from_dict(state["config"]))
-    model.load_state_dict(state["model"])
-    return model.eval()
+    return load_weights(path, DatapTracker, TrackerConfig)
 
 
 class TorchBackend:

@@ -29,7 +29,7 @@ checkpoint holds separate fusion parameters for "depth" and "no_depth".
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -37,6 +37,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from runtime.seg_features import FEATURE_LAYOUT, NUM_FEATURES
+
+from .checkpoint_io import load_weights, save_weights
 
 __all__ = ["SegConfig", "SegmentationHead", "save_segmenter", "load_segmenter", "onnx_parts",
            "DEFAULT_SEG_CHECKPOINT"]
@@ -223,19 +225,12 @@ class SegmentationHead(nn.Module):
 
 def save_segmenter(model: SegmentationHead, path: str | Path, **extra) -> None:
     """Weights and config (no optimizer) to path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(dict(config=asdict(model.config), model=model.state_dict(), **extra), path)
+    save_weights(model, path, **extra)
 
 
 def load_segmenter(path: str | Path = DEFAULT_SEG_CHECKPOINT) -> SegmentationHead:
     """The head saved at path (a `save_segmenter` file or a training checkpoint), eval mode."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    names = {f.name for f in fields(SegConfig)}
-    config = SegConfig(**{k: v for k, v in state["config"].items() if k in names})
-    model = SegmentationHead(config)
-    model.load_state_dict(state["model"])
-    return model.eval()
+    return load_weights(path, SegmentationHead, SegConfig)
 
 
 def onnx_parts(checkpoint: str | Path = DEFAULT_SEG_CHECKPOINT) -> list:

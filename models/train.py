@@ -18,9 +18,7 @@ import argparse
 import json
 import logging
 import math
-import os
 import random
-import signal
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -29,11 +27,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .checkpoint_io import dataclass_from_dict, save_state_atomic
 from .data import SampleOptions, list_cache, load_cached_clip, make_sample
 from .evaluate import clip_scores, mean_scores
 from .losses import LossOptions, tracking_loss
 from .predictor import TorchBackend, config_from_dict, save_tracker
 from .tracker import DatapTracker, TrackerConfig
+from .train_loop import StopFlag, clipped_step, warmup_cosine
 from .windows import track_video, track_windows
 
 __all__ = ["TrainConfig", "train", "validate", "main"]
@@ -71,11 +71,9 @@ class TrainConfig:
 
 
 def _config_from_dict(data: dict) -> TrainConfig:
-    nested = {"model": config_from_dict, "sample": lambda d: SampleOptions(**d),
-              "loss": lambda d: LossOptions(**d)}
-    names = {f.name for f in fields(TrainConfig)}
-    kwargs = {k: (nested[k](v) if k in nested else v) for k, v in data.items() if k in names}
-    return TrainConfig(**kwargs)
+    return dataclass_from_dict(TrainConfig, data, nested={
+        "model": config_from_dict, "sample": lambda d: SampleOptions(**d),
+        "loss": lambda d: LossOptions(**d)})
 
 
 def _override(cfg: TrainConfig, item: str) -> TrainConfig:
@@ -105,13 +103,6 @@ def _best_score(log_path: Path) -> float:
             if row.get("kind") == "val":
                 best = max(best, row["delta_avg"] + row["aj"])
     return best
-
-
-def _lr_factor(step: int, cfg: TrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 def _batch(clips: list[dict], rng: np.random.Generator, cfg: TrainConfig,
@@ -145,26 +136,12 @@ def validate(model: DatapTracker, clips: list[dict], num_tracks: int) -> dict[st
     return mean_scores(rows)
 
 
-class _Stop:
-    """Set by SIGTERM / SIGINT so the loop checkpoints and exits."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, signum, frame) -> None:  # noqa: ARG002
-        log.warning("signal %d: checkpointing and stopping", signum)
-        self.requested = True
-
-
 def _save_checkpoint(path: Path, model, optimizer, scheduler, step: int, rng, cfg) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = dict(config=asdict(model.config), train_config=asdict(cfg), model=model.state_dict(),
-                 optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), step=step,
-                 numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-                 python_rng=random.getstate())
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_state_atomic(path, dict(
+        config=asdict(model.config), train_config=asdict(cfg), model=model.state_dict(),
+        optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), step=step,
+        numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        python_rng=random.getstate()))
 
 
 def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None = None) -> Path:
@@ -188,7 +165,8 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
     torch.manual_seed(cfg.seed)
     model = DatapTracker(cfg.model).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, cfg))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
+        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio))
     rng = np.random.default_rng(cfg.seed)
     step = 0
     if state is not None:
@@ -204,9 +182,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
     val_clips = [load_cached_clip(p) for p in val_paths]
     loaded: dict[Path, dict] = {}
     paths: list[Path] = []
-    stop = _Stop()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    stop = StopFlag()
     last_ckpt = time.time()
     logf = (out / "log.jsonl").open("a")
     model.train()
@@ -227,11 +203,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
         result = track_windows(model, batch["frames"], batch["query_xy"], batch["query_frame"])
         losses = tracking_loss(result, batch["tracks"], batch["visible"], batch["dynamic"],
                                cfg.loss)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        if torch.isfinite(grad_norm):
-            optimizer.step()
+        grad_norm = clipped_step(model, optimizer, losses["total"], cfg.grad_clip)
         scheduler.step()
         step += 1
         bar.update(1)
@@ -241,7 +213,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
         count += 1
         if step % cfg.log_every == 0:
             row = dict(kind="train", step=step, lr=scheduler.get_last_lr()[0],
-                       grad_norm=float(grad_norm), clips=len(paths),
+                       grad_norm=grad_norm, clips=len(paths),
                        wall_s=time.time() - t_start, **{k: v / count for k, v in sums.items()})
             logf.write(json.dumps(row) + "\n")
             logf.flush()

@@ -30,10 +30,8 @@ import argparse
 import json
 import logging
 import math
-import os
-import signal
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +41,10 @@ from tqdm import tqdm
 
 from metrics.depth import depth_errors
 
+from .checkpoint_io import dataclass_from_dict, save_state_atomic
 from .data import list_cache, load_cached_clip
 from .depth import DepthNet, DepthNetConfig, predict_depth, save_depth_model
+from .train_loop import StopFlag, clipped_step, warmup_cosine
 
 __all__ = ["DepthTrainConfig", "depth_loss", "augment_batch", "validate_depth", "train", "main"]
 
@@ -90,13 +90,8 @@ class DepthTrainConfig:
 
 
 def _config_from_dict(data: dict) -> DepthTrainConfig:
-    names = {f.name for f in fields(DepthTrainConfig)}
-    kwargs = {k: v for k, v in data.items() if k in names}
-    if "model" in kwargs:
-        m = kwargs["model"]
-        kwargs["model"] = DepthNetConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                            for k, v in m.items()})
-    return DepthTrainConfig(**kwargs)
+    return dataclass_from_dict(DepthTrainConfig, data, nested={
+        "model": lambda d: dataclass_from_dict(DepthNetConfig, d)})
 
 
 def _gradient_loss(residual: torch.Tensor, valid: torch.Tensor, scales: int) -> torch.Tensor:
@@ -203,31 +198,11 @@ def validate_depth(model: DepthNet, clips: list[dict], frames: int) -> dict[str,
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def _lr_factor(step: int, cfg: DepthTrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, signum, frame) -> None:  # noqa: ARG002
-        log.warning("signal %d: checkpointing and stopping", signum)
-        self.requested = True
-
-
 def _save(path: Path, model, optimizer, scheduler, step: int, rng, cfg, best: float) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = dict(config=asdict(model.config), train_config=asdict(cfg), model=model.state_dict(),
-                 optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), step=step,
-                 best_abs_rel=best, numpy_rng=rng.bit_generator.state,
-                 torch_rng=torch.get_rng_state())
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_state_atomic(path, dict(
+        config=asdict(model.config), train_config=asdict(cfg), model=model.state_dict(),
+        optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), step=step,
+        best_abs_rel=best, numpy_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state()))
 
 
 def _load_train_clip(path: Path, keep: int) -> dict[str, np.ndarray]:
@@ -253,7 +228,8 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     torch.manual_seed(cfg.seed)
     model = DepthNet(cfg.model).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, cfg))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
+        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio))
     rng = np.random.default_rng(cfg.seed)
     step, best = 0, math.inf
     if state is not None:
@@ -274,9 +250,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     val_clips = [load_cached_clip(p) for p in list_cache(cfg.val_dir)[:cfg.val_clips]]
     loaded: dict[Path, dict] = {}
     paths: list[Path] = []
-    stop = _Stop()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    stop = StopFlag()
     last_ckpt, t_start = time.time(), time.time()
     logf = (out / "log.jsonl").open("a")
     model.train()
@@ -309,11 +283,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
             weight = weight.to(device)
         losses = depth_loss(pred, torch.from_numpy(deps).to(device), cfg.trim, cfg.grad_weight,
                             cfg.grad_scales, weight)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        if torch.isfinite(grad_norm):
-            optimizer.step()
+        grad_norm = clipped_step(model, optimizer, losses["total"], cfg.grad_clip)
         scheduler.step()
         step += 1
         bar.update(1)
@@ -323,7 +293,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
         count += 1
         if step % cfg.log_every == 0:
             row = dict(kind="train", step=step, lr=scheduler.get_last_lr()[0],
-                       grad_norm=float(grad_norm), clips=len(paths),
+                       grad_norm=grad_norm, clips=len(paths),
                        wall_s=time.time() - t_start, **{k: v / count for k, v in sums.items()})
             logf.write(json.dumps(row) + "\n")
             logf.flush()

@@ -32,10 +32,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
-import signal
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -47,8 +45,10 @@ from tqdm import tqdm
 from runtime.seg_features import sample_depth, track_features
 from runtime.segmentation import fuse_dynamic
 
+from .checkpoint_io import dataclass_from_dict, save_state_atomic
 from .data import list_cache, load_cached_clip
 from .segmentation import SegConfig, SegmentationHead, save_segmenter
+from .train_loop import StopFlag, clipped_step, warmup_cosine
 
 __all__ = ["SegTrainConfig", "perturb_tracks", "corrupt_depth", "make_seg_sample",
            "make_tracker_sample", "tracker_outputs", "clip_depth", "validate", "train",
@@ -285,28 +285,10 @@ def validate(model: SegmentationHead, clips: list[dict], depths: list[np.ndarray
     return out
 
 
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, signum, frame) -> None:  # noqa: ARG002
-        self.requested = True
-
-
-def _lr_factor(step: int, cfg: SegTrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    p = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
-
-
 def _save(path: Path, model, optimizer, step: int, rng, cfg, elapsed: float) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(dict(config=asdict(model.config), model=model.state_dict(),
-                    optimizer=optimizer.state_dict(), step=step, rng=rng.bit_generator.state,
-                    train_config=asdict(cfg), elapsed_s=elapsed), tmp)
-    tmp.replace(path)
+    save_state_atomic(path, dict(
+        config=asdict(model.config), model=model.state_dict(), optimizer=optimizer.state_dict(),
+        step=step, rng=rng.bit_generator.state, train_config=asdict(cfg), elapsed_s=elapsed))
 
 
 def train(cfg: SegTrainConfig, resume: bool = False) -> Path:
@@ -337,9 +319,7 @@ def train(cfg: SegTrainConfig, resume: bool = False) -> Path:
     vrng = np.random.default_rng(7)
     val_depths = [clip_depth(c, cfg.depth if cfg.depth != "none" else "gt_corrupt", vrng)
                   for c in val_clips]
-    stop = _Stop()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    stop = StopFlag()
     logf = (out / "log.jsonl").open("a")
     model.train()
     t_start = time.time() - elapsed
@@ -368,13 +348,11 @@ def train(cfg: SegTrainConfig, resume: bool = False) -> Path:
         else:
             s = make_seg_sample(clip, rng, cfg, depth)
         for g in optimizer.param_groups:
-            g["lr"] = cfg.lr * _lr_factor(step, cfg)
+            g["lr"] = cfg.lr * warmup_cosine(step, cfg.warmup_steps, cfg.steps,
+                                             cfg.min_lr_ratio)
         logit = model(torch.from_numpy(s["features"]), torch.from_numpy(s["visible"]))
         loss = _balanced_bce(logit, torch.from_numpy(s["dynamic"]))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
+        clipped_step(model, optimizer, loss, cfg.grad_clip)
         losses.append(loss.item())
         step += 1
         bar.update(1)
@@ -474,8 +452,7 @@ def fit_fusion(run: str | Path, num_clips: int = 16, depth: str = "gt_corrupt",
     run = Path(run)
     ckpt = run / "checkpoints" / "last.pt"
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    model = SegmentationHead(SegConfig(**{k: v for k, v in state["config"].items()
-                                          if k in {f.name for f in fields(SegConfig)}}))
+    model = SegmentationHead(dataclass_from_dict(SegConfig, state["config"]))
     model.load_state_dict(state["model"])
     model.eval()
     cfg = SegTrainConfig(**state.get("train_config", {}))
@@ -552,8 +529,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg_path = Path(args.out) / "config.json"
     if args.resume and cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
-        cfg = SegTrainConfig(**{k: v for k, v in stored.items()
-                                if k in {f.name for f in fields(SegTrainConfig)}})
+        cfg = dataclass_from_dict(SegTrainConfig, stored)
         cfg = replace(cfg, threads=args.threads)
     for key, value in (("depth", args.depth), ("steps", args.steps),
                        ("max_minutes", args.max_minutes)):

@@ -1,0 +1,93 @@
+"""The training scripts' shared pieces: schedule, clipped step, stop flag, saved files."""
+
+import math
+import os
+import signal
+from dataclasses import dataclass, field
+
+import pytest
+import torch
+
+from models.checkpoint_io import dataclass_from_dict, load_weights, save_state_atomic, save_weights
+from models.train_loop import StopFlag, clipped_step, warmup_cosine
+
+
+def test_warmup_cosine_closed_form():
+    assert warmup_cosine(0, 10, 110, 0.1) == pytest.approx(0.1)
+    assert warmup_cosine(9, 10, 110, 0.1) == pytest.approx(1.0)
+    assert warmup_cosine(10, 10, 110, 0.1) == pytest.approx(1.0)
+    assert warmup_cosine(60, 10, 110, 0.1) == pytest.approx(0.1 + 0.9 * 0.5)
+    assert warmup_cosine(110, 10, 110, 0.1) == pytest.approx(0.1)
+    assert warmup_cosine(500, 10, 110, 0.1) == pytest.approx(0.1)  # held past the end
+
+
+def test_clipped_step_clips_and_skips_non_finite():
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1)
+    opt = torch.optim.SGD(model.parameters(), lr=1.0)
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = 100.0 * model(torch.ones(1, 3)).sum()
+    norm = clipped_step(model, opt, loss, grad_clip=0.5)
+    assert norm == pytest.approx(100.0 * math.sqrt(4.0))  # d/dw = 100 * 1 (x3), d/db = 100
+    after = list(model.parameters())
+    step = torch.cat([(b - p.detach()).ravel() for b, p in zip(before, after, strict=True)])
+    assert float(step.norm()) == pytest.approx(0.5, rel=1e-5)  # lr 1 x the clipped gradient
+
+    before = [p.detach().clone() for p in model.parameters()]
+    bad = model(torch.full((1, 3), float("nan"))).sum()
+    assert not math.isfinite(clipped_step(model, opt, bad, grad_clip=0.5))
+    for b, p in zip(before, model.parameters(), strict=True):
+        assert torch.equal(b, p.detach())
+
+
+def test_stop_flag_set_by_signal():
+    old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        stop = StopFlag()
+        assert not stop.requested
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.requested
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+@dataclass
+class _Inner:
+    sizes: tuple[int, int] = (1, 2)
+
+
+@dataclass
+class _Outer:
+    name: str = "a"
+    widths: tuple[int, ...] = (3,)
+    inner: _Inner = field(default_factory=_Inner)
+
+
+def test_dataclass_from_dict_ignores_unknown_and_makes_tuples():
+    got = dataclass_from_dict(_Outer, {"name": "b", "widths": [4, 5], "dropped": 1,
+                                       "inner": {"sizes": [6, 7]}},
+                              nested={"inner": lambda d: dataclass_from_dict(_Inner, d)})
+    assert got == _Outer(name="b", widths=(4, 5), inner=_Inner(sizes=(6, 7)))
+
+
+class _Net(torch.nn.Module):
+    def __init__(self, config: _Inner) -> None:
+        super().__init__()
+        self.config = config
+        self.lin = torch.nn.Linear(*config.sizes)
+
+
+def test_weights_round_trip_and_atomic_state(tmp_path):
+    torch.manual_seed(0)
+    net = _Net(_Inner(sizes=(3, 2)))
+    save_weights(net, tmp_path / "sub" / "w.pt", step=7)
+    back = load_weights(tmp_path / "sub" / "w.pt", _Net, _Inner)
+    assert back.config == net.config and not back.training
+    assert torch.equal(back.lin.weight, net.lin.weight)
+    assert torch.load(tmp_path / "sub" / "w.pt", weights_only=False)["step"] == 7
+
+    save_state_atomic(tmp_path / "ck" / "last.pt", {"step": 3})
+    save_state_atomic(tmp_path / "ck" / "last.pt", {"step": 4})
+    assert [p.name for p in (tmp_path / "ck").iterdir()] == ["last.pt"]
+    assert torch.load(tmp_path / "ck" / "last.pt")["step"] == 4
