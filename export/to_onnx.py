@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from runtime.outputs import OutputDirError
+
 from .parts import OnnxPart
 
 __all__ = ["OPSET", "DEFAULT_OUT", "SourcedParts", "ExportError", "export_part",
@@ -194,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     except ParityError as err:
         print(f"error: {err}\n{out_dir} left unchanged", file=sys.stderr)
         return 1
-    except ExportError as err:
+    except (ExportError, OutputDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(_summary(manifest, out_dir))

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .outputs import OutputDirError, check_output_dir
+
 log = logging.getLogger("datap")
 
 # The bundled default: a deterministic generated clip (evaluation split: several movers,
@@ -94,7 +96,8 @@ def _run_demo(args: argparse.Namespace, options) -> int:
 
     from .pipeline import Pipeline
 
-    out = args.output or Path(tempfile.mkdtemp(prefix="datap-demo-"))
+    out = check_output_dir(args.output) if args.output else Path(
+        tempfile.mkdtemp(prefix="datap-demo-"))
     start = time.perf_counter()
     clip = synth.generate_clip(DEMO_SEED, **DEMO_OPTIONS)
     print(f"demo clip: {clip.num_frames} frames {clip.width}x{clip.height}, "
@@ -234,12 +237,14 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError("give a video file or image folder, or --demo")
         source = Path(args.input)
         out = args.output or source.parent / f"{source.stem or source.name}_datap"
+        check_output_dir(out)  # before minutes of work, not after
         result = Pipeline(options).run(source, fps=args.fps, stride=args.stride,
                                        max_frames=args.max_frames, progress=not args.quiet)
         result.save(out, video=args.video, save_depth=args.save_depth)
         _print_summary(result, out)
         return EXIT_NO_MOTION if result.status == "static_camera" else 0
-    except (UserError, InputError, ModelsMissingError, DepthModelError) as err:
+    except (UserError, InputError, OutputDirError, ModelsMissingError,
+            DepthModelError) as err:
         print(f"datap-run: error: {err}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:

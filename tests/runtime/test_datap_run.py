@@ -39,8 +39,12 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys):
     (["--demo", "--intrinsics", "1,2"], "--intrinsics"),
     (["--demo", "--depth-model", "nowhere.onnx"], "no such file"),
     (["--demo", "--max-static-frames", "-1"], "--max-static-frames"),
+    (["--demo", "-o", "afile"], "exists and is not a folder"),
+    (["frames", "-o", "afile/out"], "afile is not a folder"),
 ])
 def test_user_mistakes_give_one_line_and_exit_2(tmp_path, args, message):
+    (tmp_path / "afile").write_text("a file where the output folder should go")
+    (tmp_path / "frames").mkdir()  # never read: the output is checked before any work
     done = subprocess.run([sys.executable, "-m", "runtime.cli", *args], capture_output=True,
                           text=True, cwd=tmp_path)
     assert done.returncode == EXIT_USER_ERROR

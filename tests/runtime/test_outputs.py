@@ -1,6 +1,6 @@
 import pytest
 
-from runtime.outputs import atomic_output_dir
+from runtime.outputs import OutputDirError, atomic_output_dir, check_output_dir
 
 
 def test_success_replaces_the_destination(tmp_path):
@@ -28,5 +28,15 @@ def test_failure_leaves_the_destination_untouched(tmp_path):
 
 def test_a_file_in_the_way_is_an_error(tmp_path):
     (tmp_path / "out").write_text("not a folder")
-    with pytest.raises(FileExistsError), atomic_output_dir(tmp_path / "out"):
+    with pytest.raises(OutputDirError, match="not a folder"), atomic_output_dir(tmp_path / "out"):
         pass
+
+
+def test_check_output_dir_refuses_what_cannot_be_written_and_creates_nothing(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OutputDirError, match="is not a folder"):
+        check_output_dir(tmp_path / "afile" / "deeper" / "out")
+    with pytest.raises(OutputDirError, match="exists and is not a folder"):
+        check_output_dir(tmp_path / "afile")
+    assert check_output_dir(tmp_path / "new" / "out") == tmp_path / "new" / "out"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # no probe, no parents
