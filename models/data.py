@@ -76,34 +76,57 @@ def _clip_path(cache_dir: Path, seed: int) -> Path:
 
 
 def generate_cache(cache_dir: str | Path, seeds: list[int], options: CacheOptions | None = None,
-                   *, progress: bool = True) -> list[Path]:
+                   *, progress: bool = True, workers: int = 1) -> list[Path]:
     """Generate the clips of `seeds` into cache_dir (skipping ones already there); returns paths.
 
     Each file is written to a temporary name and renamed, so a reader never sees a partial clip
-    and an interrupted run resumes where it stopped.
+    and an interrupted run resumes where it stopped. workers > 1: that many forked processes,
+    one clip each at a time (a trainer reading the cache can start before they finish).
     """
-    import synth  # imported here: the cache readers do not need the generator
-
     options = options or CacheOptions()
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for seed in tqdm(seeds, desc="clips", disable=not progress):
-        path = _clip_path(cache_dir, seed)
-        paths.append(path)
-        if path.exists():
-            continue
-        clip = synth.generate_clip(seed, num_frames=options.num_frames,
-                                   image_size=tuple(options.image_size),
-                                   num_tracks=options.num_tracks,
-                                   dynamic_query_fraction=options.dynamic_query_fraction)
-        tmp = path.with_suffix(".tmp.npz")
-        arrays = clip_arrays(clip)
-        if options.geometry:
-            arrays.update(geometry_arrays(clip))
-        np.savez(tmp, seed=np.int64(seed), **arrays)
-        os.replace(tmp, path)
+    paths = [_clip_path(cache_dir, seed) for seed in seeds]
+    todo = [(seed, path) for seed, path in zip(seeds, paths, strict=True) if not path.exists()]
+    bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc="clips",
+               disable=not progress)
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(workers, initializer=_one_thread) as pool:
+            for _ in pool.imap_unordered(_write_clip_job, [(s, p, options) for s, p in todo]):
+                bar.update(1)
+    else:
+        for seed, path in todo:
+            _write_clip(seed, path, options)
+            bar.update(1)
+    bar.close()
     return paths
+
+
+def _one_thread() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one process a core: OpenCV's own threads would only compete
+
+
+def _write_clip_job(job: tuple[int, Path, CacheOptions]) -> None:
+    _write_clip(*job)
+
+
+def _write_clip(seed: int, path: Path, options: CacheOptions) -> None:
+    import synth  # imported here: the cache readers do not need the generator
+
+    clip = synth.generate_clip(seed, num_frames=options.num_frames,
+                               image_size=tuple(options.image_size),
+                               num_tracks=options.num_tracks,
+                               dynamic_query_fraction=options.dynamic_query_fraction)
+    tmp = path.with_suffix(".tmp.npz")
+    arrays = clip_arrays(clip)
+    if options.geometry:
+        arrays.update(geometry_arrays(clip))
+    np.savez(tmp, seed=np.int64(seed), **arrays)
+    os.replace(tmp, path)
 
 
 def list_cache(cache_dir: str | Path) -> list[Path]:
@@ -179,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=CacheOptions.num_frames)
     parser.add_argument("--geometry", action="store_true",
                         help="also store depth, mover masks, K and poses (depth/segmentation)")
+    parser.add_argument("--workers", type=int, default=1, help="generator processes")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.eval:
@@ -187,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [synth.train_seed(i) for i in range(args.start, args.start + args.count)]
     options = CacheOptions(num_frames=args.frames, geometry=args.geometry)
     log.info("generating %d clips into %s with %s", len(seeds), args.out, asdict(options))
-    generate_cache(args.out, seeds, options)
+    generate_cache(args.out, seeds, options, workers=args.workers)
     return 0
 
 

@@ -123,9 +123,11 @@ def load_depth_model(path: str | Path = DEFAULT_DEPTH_CHECKPOINT) -> DepthNet:
     return load_weights(path, DepthNet, DepthNetConfig)
 
 
-def _to_input(frames: np.ndarray, size: tuple[int, int]) -> Tensor:
-    """frames [T, H, W, 3] uint8 -> [T, 3, h, w] float32 in [0, 1] at size (w, h)."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+def _to_input(frames: np.ndarray, size: tuple[int, int],
+              device: torch.device | None = None) -> Tensor:
+    """frames [T, H, W, 3] uint8 -> [T, 3, h, w] float32 in [0, 1] at size (w, h), on device."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).to(device)
+    x = x.permute(0, 3, 1, 2).float() / 255.0
     if tuple(x.shape[-2:]) != (size[1], size[0]):
         x = F.interpolate(x, size=(size[1], size[0]), mode="bilinear", align_corners=False,
                           antialias=True)
@@ -138,14 +140,15 @@ def predict_log_depth(frames: np.ndarray, model: DepthNet, batch: int = 8) -> np
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be [T, H, W, 3], got {frames.shape}")
     model.eval()
+    device = next(model.parameters()).device
     H, W = frames.shape[1:3]
     out = []
     for i in range(0, len(frames), batch):
-        x = _to_input(frames[i:i + batch], model.config.input_size)
+        x = _to_input(frames[i:i + batch], model.config.input_size, device)
         y = model(x)[:, None]  # [b, 1, h, w]
         if tuple(y.shape[-2:]) != (H, W):
             y = F.interpolate(y, size=(H, W), mode="bilinear", align_corners=False)
-        out.append(y[:, 0].numpy())
+        out.append(y[:, 0].cpu().numpy())
     return np.concatenate(out).astype(np.float32)
 
 

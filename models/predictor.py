@@ -43,43 +43,48 @@ def load_tracker(path: str | Path = DEFAULT_CHECKPOINT) -> DatapTracker:
 
 
 class TorchBackend:
-    """`runtime.windows.TrackerBackend` on a torch `DatapTracker` (CPU, no grad)."""
+    """`runtime.windows.TrackerBackend` on a torch `DatapTracker` (no grad; on the model's
+    device, numpy in and out)."""
 
     def __init__(self, model: DatapTracker, input_size: tuple[int, int] = (256, 192),
                  encode_batch: int = 8) -> None:
         self.model = model.eval()
+        self.device = next(model.parameters()).device
         self.window = model.config.window
         self.window_stride = model.config.window_stride
         self.window_init = model.config.window_init
         self.input_size = tuple(input_size)
         self.encode_batch = encode_batch
 
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
+
     @torch.inference_mode()
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """frames [T, 3, H, W] float32 in [0, 1] -> [T, C, H/4, W/4]."""
         n = self.encode_batch
-        out = [self.model.encoder(torch.from_numpy(np.ascontiguousarray(frames[i:i + n])))
+        out = [self.model.encoder(self._tensor(frames[i:i + n]))
                for i in range(0, frames.shape[0], n)]
-        return torch.cat(out).numpy()
+        return torch.cat(out).cpu().numpy()
 
     @torch.inference_mode()
     def query_features(self, fmaps: np.ndarray, query_t: np.ndarray,
                        query_xy: np.ndarray) -> np.ndarray:
         """fmaps [T, C, h, w], query_t [N], query_xy [N, 2] -> [N, C]."""
-        f = self.model.query_features(torch.from_numpy(fmaps)[None],
-                                      torch.from_numpy(query_t.astype(np.int64))[None],
-                                      torch.from_numpy(query_xy.astype(np.float32))[None])
-        return f[0].numpy()
+        f = self.model.query_features(self._tensor(fmaps)[None],
+                                      self._tensor(query_t.astype(np.int64))[None],
+                                      self._tensor(query_xy.astype(np.float32))[None])
+        return f[0].cpu().numpy()
 
     @torch.inference_mode()
     def step(self, fmaps, query_feat, query_xy, query_t, coords, vis, dyn):
         """One window (see `TrackerBackend.step`)."""
         W, H = self.input_size
-        t = [torch.from_numpy(np.ascontiguousarray(a))[None] for a in
+        t = [self._tensor(a)[None] for a in
              (fmaps, query_feat, query_xy.astype(np.float32), query_t.astype(np.int64),
               coords.astype(np.float32), vis.astype(np.float32), dyn.astype(np.float32))]
         c, v, d = self.model.step(*t, (W, H))
-        return c[-1, 0].numpy(), v[0].numpy(), d[0].numpy()
+        return c[-1, 0].cpu().numpy(), v[0].cpu().numpy(), d[0].cpu().numpy()
 
 
 def predict_tracks(frames: np.ndarray, queries: np.ndarray, model: DatapTracker | None = None,

@@ -2,7 +2,7 @@
 
     python -m models.train_depth --out runs/depth_v1 [--resume] [--threads 1]
         [--device cpu|cuda] [--steps N] [--init-from models/checkpoints/depth.pt]
-        [--mover-weight W] [--lr LR] [--warmup-steps N] [--max-minutes M]
+        [--mover-weight W] [--lr LR] [--warmup-steps N] [--max-minutes M [--schedule-by-time]]
 
 Data: frames and z-depth of the clips in ``cache_dir`` (clips cached with ``--geometry``),
 re-listed as the cache grows; evaluation clips (``val_dir``) are only validated on.
@@ -15,7 +15,8 @@ L1 on the pixels of moving objects (the cache's mover masks) against the static 
 fusion converts the movers' depth with the static pixels' fit, so their offset from the
 static scene is what counts there, and at a few per cent of the pixels they barely move an
 unweighted loss. ``init_from`` starts from saved weights (a fine-tune, fresh optimizer and
-schedule); ``max_minutes`` stops training after that much wall time (a CPU budget).
+schedule); ``max_minutes`` stops training after that much wall time (a CPU budget), and
+with ``schedule_by_time`` the cosine follows the time spent instead of the steps.
 
 Writes ``config.json``, ``log.jsonl`` (train rows; ``"kind": "val"`` rows with AbsRel and
 delta1 after per-frame inverse-depth scale/shift alignment, see `metrics.depth`),
@@ -44,7 +45,7 @@ from metrics.depth import depth_errors
 from .checkpoint_io import dataclass_from_dict, save_state_atomic
 from .data import list_cache, load_cached_clip
 from .depth import DepthNet, DepthNetConfig, predict_depth, save_depth_model
-from .train_loop import StopFlag, clipped_step, warmup_cosine
+from .train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
 
 __all__ = ["DepthTrainConfig", "depth_loss", "augment_batch", "validate_depth", "train", "main"]
 
@@ -69,6 +70,7 @@ class DepthTrainConfig:
     mover_weight: float = 1.0
     init_from: str = ""  # weights (`models.depth.save_depth_model`) to fine-tune from
     max_minutes: float = 0.0  # 0: no time limit
+    schedule_by_time: bool = False  # with max_minutes: the cosine ends when the time does
     seed: int = 0
     device: str = "cpu"
     threads: int = 1
@@ -227,9 +229,10 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     torch.manual_seed(cfg.seed)
     model = DepthNet(cfg.model).to(device)
+    budget = TimeBudget(cfg.max_minutes, cfg.schedule_by_time)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
-        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio))
+        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio, budget.progress()))
     rng = np.random.default_rng(cfg.seed)
     step, best = 0, math.inf
     if state is not None:
@@ -257,8 +260,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     bar = tqdm(total=cfg.steps, initial=step, desc="train depth", mininterval=30)
     sums: dict[str, float] = {}
     count = 0
-    budget_end = t_start + 60 * cfg.max_minutes if cfg.max_minutes > 0 else math.inf
-    while step < cfg.steps and not stop.requested and time.time() < budget_end:
+    while step < cfg.steps and not stop.requested and budget.left():
         if not paths or step % cfg.rescan_every == 0:
             paths = [p for p in list_cache(cfg.cache_dir) if p.exists()]
             if not paths:
@@ -335,6 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float)
     parser.add_argument("--warmup-steps", type=int)
     parser.add_argument("--max-minutes", type=float, help="stop after this much wall time")
+    parser.add_argument("--schedule-by-time", action="store_true",
+                        help="with --max-minutes: the learning-rate cosine follows the time")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any DepthTrainConfig field (batch_size=16)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     stored = Path(args.out) / "config.json"
@@ -344,8 +350,12 @@ def main(argv: list[str] | None = None) -> int:
                                    ("threads", args.threads), ("init_from", args.init_from),
                                    ("mover_weight", args.mover_weight), ("lr", args.lr),
                                    ("warmup_steps", args.warmup_steps),
-                                   ("max_minutes", args.max_minutes)) if v is not None}
+                                   ("max_minutes", args.max_minutes),
+                                   ("schedule_by_time", args.schedule_by_time or None))
+                 if v is not None}
     cfg = replace(cfg, out=args.out, **overrides)
+    for item in args.set:
+        cfg = override_field(cfg, item)
     train(cfg, resume=args.resume)
     return 0
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from models.checkpoint_io import dataclass_from_dict, load_weights, save_state_atomic, save_weights
-from models.train_loop import StopFlag, clipped_step, warmup_cosine
+from models.train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
 
 
 def test_warmup_cosine_closed_form():
@@ -91,3 +91,29 @@ def test_weights_round_trip_and_atomic_state(tmp_path):
     save_state_atomic(tmp_path / "ck" / "last.pt", {"step": 4})
     assert [p.name for p in (tmp_path / "ck").iterdir()] == ["last.pt"]
     assert torch.load(tmp_path / "ck" / "last.pt")["step"] == 4
+
+
+def test_override_field_nested_json_and_unknown_keys():
+    cfg = _Outer()
+    assert override_field(cfg, "name=zed").name == "zed"
+    assert override_field(cfg, "widths=[1, 2]").widths == [1, 2]  # JSON, as given
+    assert override_field(cfg, "inner.sizes=[8, 9]").inner.sizes == [8, 9]
+    with pytest.raises(ValueError, match="unknown option 'nope'"):
+        override_field(cfg, "nope=1")
+    with pytest.raises(ValueError, match="unknown option 'inner.nope'"):
+        override_field(cfg, "inner.nope=1")
+
+
+def test_time_budget_drives_the_schedule(monkeypatch):
+    now = [1000.0]
+    monkeypatch.setattr("models.train_loop.time.time", lambda: now[0])
+    budget = TimeBudget(minutes=2.0, schedule_by_time=True)
+    assert budget.left() and budget.progress() == 0.0
+    now[0] += 60.0
+    assert budget.progress() == pytest.approx(0.5)
+    assert warmup_cosine(50, 10, 10**6, 0.0, budget.progress()) == pytest.approx(0.5)
+    now[0] += 61.0
+    assert not budget.left()
+    assert warmup_cosine(50, 10, 10**6, 0.0, budget.progress()) == pytest.approx(0.0)
+    unlimited = TimeBudget(minutes=0.0, schedule_by_time=True)
+    assert unlimited.left() and unlimited.progress() is None  # no budget: by steps
