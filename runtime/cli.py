@@ -4,9 +4,9 @@
     datap-run frames/ --fps 24 -o out  # a folder of images
     datap-run --demo                   # the bundled generated clip, compared to its truth
 
-Exit codes: 0 done; 1 internal error (a bug: please report it); 2 unusable input (one
-line says why; nothing is written); 3 written, but the camera does not move, so there is
-no 3D reconstruction.
+Exit codes: 0 done; 1 internal error (a bug: please report it); 2 unusable input, or an
+output folder that cannot be written (checked before any work): one line says why, nothing
+is written; 3 written, but the camera does not move, so there is no 3D reconstruction.
 """
 
 from __future__ import annotations
