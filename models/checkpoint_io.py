@@ -16,7 +16,8 @@ from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["dataclass_from_dict", "save_weights", "load_weights", "save_state_atomic"]
+__all__ = ["dataclass_from_dict", "save_weights", "load_weights", "start_from",
+           "save_state_atomic"]
 
 C = TypeVar("C")
 
@@ -54,6 +55,14 @@ def load_weights(path: str | Path, model_cls: Callable[[Any], torch.nn.Module],
     model = model_cls(dataclass_from_dict(config_cls, state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()
+
+
+def start_from(model: torch.nn.Module, init: torch.nn.Module, source: str | Path) -> None:
+    """Copy init's weights into model, the start of a fine-tune; a network config that
+    differs (the weights would not fit, or would mean something else) is a ValueError."""
+    if asdict(init.config) != asdict(model.config):
+        raise ValueError(f"{source}: its network config differs from this run's")
+    model.load_state_dict(init.state_dict())
 
 
 def save_state_atomic(path: str | Path, state: dict[str, Any]) -> None:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint_io import dataclass_from_dict, save_state_atomic
+from .checkpoint_io import dataclass_from_dict, save_state_atomic, start_from
 from .data import SampleOptions, list_cache, load_cached_clip, make_sample
 from .evaluate import clip_scores, mean_scores
 from .losses import LossOptions, tracking_loss
@@ -168,10 +168,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
         torch.set_rng_state(state["torch_rng"])
         random.setstate(state["python_rng"])
     elif cfg.init_from:
-        init = load_tracker(cfg.init_from)
-        if asdict(init.config) != asdict(cfg.model):
-            raise ValueError(f"{cfg.init_from}: its network config differs from this run's")
-        model.load_state_dict(init.state_dict())
+        start_from(model, load_tracker(cfg.init_from), cfg.init_from)
         log.info("fine-tuning from %s", cfg.init_from)
 
     val_paths = list_cache(cfg.val_dir)[:cfg.val_clips]

@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from metrics.depth import depth_errors
 
-from .checkpoint_io import dataclass_from_dict, save_state_atomic
+from .checkpoint_io import dataclass_from_dict, save_state_atomic, start_from
 from .data import list_cache, load_cached_clip
 from .depth import DepthNet, DepthNetConfig, predict_depth, save_depth_model
 from .train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
@@ -245,10 +245,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     elif cfg.init_from:
         from .depth import load_depth_model
 
-        init = load_depth_model(cfg.init_from)
-        if asdict(init.config) != asdict(cfg.model):
-            raise ValueError(f"{cfg.init_from}: its network config differs from this run's")
-        model.load_state_dict(init.state_dict())
+        start_from(model, load_depth_model(cfg.init_from), cfg.init_from)
         log.info("fine-tuning from %s", cfg.init_from)
     val_clips = [load_cached_clip(p) for p in list_cache(cfg.val_dir)[:cfg.val_clips]]
     loaded: dict[Path, dict] = {}
