@@ -6,8 +6,9 @@ import json
 import pytest
 
 from models.depth import DepthNet, load_depth_model
-from models.device_round import main, trainer_command
+from models.device_round import HELD_OUT_SEEDS, main, trainer_command, training_seed_ranges
 from models.predictor import DatapTracker, load_tracker
+from models.segmentation import SegmentationHead, load_segmenter
 
 
 def test_a_tiny_round_on_the_cpu_writes_loadable_checkpoints(tmp_path):
@@ -16,19 +17,22 @@ def test_a_tiny_round_on_the_cpu_writes_loadable_checkpoints(tmp_path):
                  "--cache", str(tmp_path / "cache"), "--device", "cpu", "--minutes", "0.1",
                  "--clips", "3", "--val-clips", "1", "--workers", "2", "--min-clips", "1",
                  "--depth-set", "val_clips=1", "--depth-set", "batch_size=2",
-                 "--tracker-set", "val_clips=1", "--tracker-set", "val_tracks=16"])
+                 "--tracker-set", "val_clips=1", "--tracker-set", "val_tracks=16",
+                 "--segmentation-set", "val_clips=1"])
     assert code == 0
     files = sorted(p.name for p in out.iterdir())
     assert files == ["depth_last.pt", "depth_log.jsonl", "round.json", "round.log",
-                     "tracker_last.pt", "tracker_log.jsonl"]
+                     "segmentation_last.pt", "segmentation_log.jsonl", "tracker_last.pt",
+                     "tracker_log.jsonl"]
     assert all(p.is_file() for p in out.iterdir()) and len(files) <= 8
     record = json.loads((out / "round.json").read_text())
-    for part in ("depth", "tracker"):
+    for part in ("depth", "tracker", "segmentation"):
         run = record["runs"][part]
         assert run["exit_code"] == 0 and run["weights"] and run["steps"] >= 1
         assert run["seconds"] < 120  # the budget (6 s) plus start-up, not the 10**6 steps
     assert isinstance(load_depth_model(out / "depth_last.pt"), DepthNet)
     assert isinstance(load_tracker(out / "tracker_last.pt"), DatapTracker)
+    assert isinstance(load_segmenter(out / "segmentation_last.pt"), SegmentationHead)
     assert len(list((tmp_path / "cache" / "geo_train_256x192").glob("clip_*.npz"))) == 3
 
 
@@ -39,5 +43,15 @@ def test_trainer_commands_follow_the_time_and_the_cache(tmp_path):
     assert f"cache_dir={tmp_path / 'c' / 'geo_train_256x192'}" in cmd and cmd[-1] == "lr=0.1"
     assert trainer_command("depth", tmp_path, tmp_path, 1.0, "cpu", 1, [])[2] == \
         "models.train_depth"
+    seg = trainer_command("segmentation", tmp_path, tmp_path, 1.0, "cuda", 1, [])
+    assert seg[2] == "models.train_seg" and "--schedule-by-time" in seg
     with pytest.raises(ValueError, match="unknown part"):
-        trainer_command("segmentation", tmp_path, tmp_path, 1.0, "cpu", 1, [])
+        trainer_command("flow", tmp_path, tmp_path, 1.0, "cpu", 1, [])
+
+
+def test_the_training_seeds_skip_the_held_out_ones():
+    for count in (3, 284, 290, 500, 1500):
+        ranges = training_seed_ranges(count)
+        seeds = [s for a, b in ranges for s in range(a, b)]
+        assert len(seeds) == count == len(set(seeds)) and seeds[0] == 0
+        assert not any(lo <= s < hi for s in seeds for lo, hi in HELD_OUT_SEEDS)
