@@ -37,7 +37,14 @@ from .evaluate import clip_scores, mean_scores
 from .losses import LossOptions, tracking_loss
 from .predictor import TorchBackend, config_from_dict, load_tracker, save_tracker
 from .tracker import DatapTracker, TrackerConfig
-from .train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
+from .train_loop import (
+    StopFlag,
+    TimeBudget,
+    TrainLog,
+    adamw_with_schedule,
+    clipped_step,
+    override_field,
+)
 from .windows import track_video, track_windows
 
 __all__ = ["TrainConfig", "train", "validate", "main"]
@@ -154,9 +161,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
     torch.manual_seed(cfg.seed)
     model = DatapTracker(cfg.model).to(device)
     budget = TimeBudget(cfg.max_minutes, cfg.schedule_by_time)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
-        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio, budget.progress()))
+    optimizer, scheduler = adamw_with_schedule(model, cfg, budget)
     rng = np.random.default_rng(cfg.seed)
     step = 0
     if state is not None:
@@ -180,8 +185,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
     logf = (out / "log.jsonl").open("a")
     model.train()
     bar = tqdm(total=cfg.steps, initial=step, desc="train", mininterval=30)
-    sums: dict[str, float] = {}
-    count = 0
+    train_log = TrainLog(logf)
     t_start = time.time()
     while step < cfg.steps and not stop.requested and budget.left():
         if not paths or step % cfg.rescan_every == 0:
@@ -200,19 +204,12 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
         scheduler.step()
         step += 1
         bar.update(1)
-        for k, v in losses.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach())
-        sums["step_s"] = sums.get("step_s", 0.0) + time.time() - t0
-        count += 1
+        train_log.add(losses, time.time() - t0)
         if step % cfg.log_every == 0:
-            row = dict(kind="train", step=step, lr=scheduler.get_last_lr()[0],
-                       grad_norm=grad_norm, clips=len(paths),
-                       wall_s=time.time() - t_start, **{k: v / count for k, v in sums.items()})
-            logf.write(json.dumps(row) + "\n")
-            logf.flush()
+            row = train_log.write(step=step, lr=scheduler.get_last_lr()[0], grad_norm=grad_norm,
+                                  clips=len(paths), wall_s=time.time() - t_start)
             log.info("step %d loss %.3f coords %.3f vis %.3f dyn %.3f (%.2f s/step)", step,
                      row["total"], row["coords"], row["vis"], row["dyn"], row["step_s"])
-            sums, count = {}, 0
         if val_clips and (step % cfg.val_every == 0 or step == cfg.steps):
             t_val = time.time()
             scores = validate(model, val_clips, cfg.val_tracks)

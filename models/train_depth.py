@@ -45,7 +45,14 @@ from metrics.depth import depth_errors
 from .checkpoint_io import dataclass_from_dict, save_state_atomic, start_from
 from .data import list_cache, load_cached_clip
 from .depth import DepthNet, DepthNetConfig, predict_depth, save_depth_model
-from .train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
+from .train_loop import (
+    StopFlag,
+    TimeBudget,
+    TrainLog,
+    adamw_with_schedule,
+    clipped_step,
+    override_field,
+)
 
 __all__ = ["DepthTrainConfig", "depth_loss", "augment_batch", "validate_depth", "train", "main"]
 
@@ -230,9 +237,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     torch.manual_seed(cfg.seed)
     model = DepthNet(cfg.model).to(device)
     budget = TimeBudget(cfg.max_minutes, cfg.schedule_by_time)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
-        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio, budget.progress()))
+    optimizer, scheduler = adamw_with_schedule(model, cfg, budget)
     rng = np.random.default_rng(cfg.seed)
     step, best = 0, math.inf
     if state is not None:
@@ -255,8 +260,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     logf = (out / "log.jsonl").open("a")
     model.train()
     bar = tqdm(total=cfg.steps, initial=step, desc="train depth", mininterval=30)
-    sums: dict[str, float] = {}
-    count = 0
+    train_log = TrainLog(logf)
     while step < cfg.steps and not stop.requested and budget.left():
         if not paths or step % cfg.rescan_every == 0:
             paths = [p for p in list_cache(cfg.cache_dir) if p.exists()]
@@ -286,17 +290,10 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
         scheduler.step()
         step += 1
         bar.update(1)
-        for k, v in losses.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach())
-        sums["step_s"] = sums.get("step_s", 0.0) + time.time() - t0
-        count += 1
+        train_log.add(losses, time.time() - t0)
         if step % cfg.log_every == 0:
-            row = dict(kind="train", step=step, lr=scheduler.get_last_lr()[0],
-                       grad_norm=grad_norm, clips=len(paths),
-                       wall_s=time.time() - t_start, **{k: v / count for k, v in sums.items()})
-            logf.write(json.dumps(row) + "\n")
-            logf.flush()
-            sums, count = {}, 0
+            train_log.write(step=step, lr=scheduler.get_last_lr()[0], grad_norm=grad_norm,
+                            clips=len(paths), wall_s=time.time() - t_start)
         if val_clips and (step % cfg.val_every == 0 or step == cfg.steps):
             t_val = time.time()
             scores = validate_depth(model, val_clips, cfg.val_frames)

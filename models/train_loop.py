@@ -10,11 +10,12 @@ import math
 import signal
 import time
 from dataclasses import fields, replace
-from typing import Any
+from typing import IO, Any
 
 import torch
 
-__all__ = ["warmup_cosine", "TimeBudget", "clipped_step", "StopFlag", "override_field"]
+__all__ = ["warmup_cosine", "TimeBudget", "adamw_with_schedule", "clipped_step", "StopFlag",
+           "TrainLog", "override_field"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,16 @@ class TimeBudget:
         return (time.time() - self.start) / self.seconds if self.by_time else None
 
 
+def adamw_with_schedule(model: torch.nn.Module, cfg: Any, budget: TimeBudget
+                        ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """AdamW at cfg.lr / cfg.weight_decay and its warm-up cosine schedule (cfg.warmup_steps,
+    cfg.steps, cfg.min_lr_ratio; following the budget's time where it says so)."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: warmup_cosine(
+        s, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio, budget.progress()))
+    return optimizer, scheduler
+
+
 def clipped_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                  loss: torch.Tensor, grad_clip: float) -> float:
     """Backward, clip the gradient norm to grad_clip, and step unless it is not finite (one
@@ -77,6 +88,33 @@ class StopFlag:
     def __call__(self, signum, frame) -> None:  # noqa: ARG002
         log.warning("signal %d: checkpointing and stopping", signum)
         self.requested = True
+
+
+class TrainLog:
+    """The training rows of a log.jsonl: each the mean of the losses and the step time
+    since the previous row."""
+
+    def __init__(self, file: IO[str]) -> None:
+        self.file = file
+        self.sums: dict[str, float] = {}
+        self.count = 0
+
+    def add(self, losses: dict[str, torch.Tensor], step_s: float) -> None:
+        """Accumulate one step's losses (scalar tensors) and its time."""
+        for k, v in losses.items():
+            self.sums[k] = self.sums.get(k, 0.0) + float(v.detach())
+        self.sums["step_s"] = self.sums.get("step_s", 0.0) + step_s
+        self.count += 1
+
+    def write(self, **fields: Any) -> dict[str, Any]:
+        """Write ``{"kind": "train", **fields, **means}`` as one line and start afresh;
+        returns the row."""
+        row = dict(kind="train", **fields,
+                   **{k: v / max(1, self.count) for k, v in self.sums.items()})
+        self.file.write(json.dumps(row) + "\n")
+        self.file.flush()
+        self.sums, self.count = {}, 0
+        return row
 
 
 def override_field(cfg: Any, item: str) -> Any:

@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from models.checkpoint_io import dataclass_from_dict, load_weights, save_state_atomic, save_weights
-from models.train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
+from models.train_loop import (
+    StopFlag,
+    TimeBudget,
+    TrainLog,
+    clipped_step,
+    override_field,
+    warmup_cosine,
+)
 
 
 def test_warmup_cosine_closed_form():
@@ -117,3 +124,18 @@ def test_time_budget_drives_the_schedule(monkeypatch):
     assert warmup_cosine(50, 10, 10**6, 0.0, budget.progress()) == pytest.approx(0.0)
     unlimited = TimeBudget(minutes=0.0, schedule_by_time=True)
     assert unlimited.left() and unlimited.progress() is None  # no budget: by steps
+
+
+def test_train_log_rows_are_means_since_the_last_row():
+    import io
+    import json
+
+    buf = io.StringIO()
+    tl = TrainLog(buf)
+    tl.add({"total": torch.tensor(1.0)}, 0.5)
+    tl.add({"total": torch.tensor(3.0)}, 1.5)
+    row = tl.write(step=2)
+    assert row == {"kind": "train", "step": 2, "total": 2.0, "step_s": 1.0}
+    tl.add({"total": torch.tensor(5.0)}, 2.0)
+    tl.write(step=3)
+    assert [json.loads(x)["total"] for x in buf.getvalue().splitlines()] == [2.0, 5.0]
