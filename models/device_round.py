@@ -57,10 +57,13 @@ ROUND_SETTINGS = {
     "segmentation": ["fusion_holdout=0", "tracker_mix=0.0", "val_every=2000",
                      "checkpoint_every=2000"],
 }
-#: and on a GPU, bigger batches than the CPU runs' (depth 8, tracker 1)
+#: and on a GPU, bigger batches than the CPU runs' (depth 8, tracker 1), made ahead by
+#: worker processes: one process's numpy augmentation takes 0.13 s for a depth batch of
+#: 16 and 0.26 s for a tracker batch of 4 (2-core VM), far more than a GPU step
 GPU_SETTINGS = {
-    "depth": ["batch_size=16"],
-    "tracker": ["batch_size=4", "sample.num_frames=16", "sample.num_tracks=256"],
+    "depth": ["batch_size=16", "data_workers=6"],
+    "tracker": ["batch_size=4", "sample.num_frames=16", "sample.num_tracks=256",
+                "data_workers=6"],
     "segmentation": [],
 }
 

@@ -38,6 +38,7 @@ from .losses import LossOptions, tracking_loss
 from .predictor import TorchBackend, config_from_dict, load_tracker, save_tracker
 from .tracker import DatapTracker, TrackerConfig
 from .train_loop import (
+    BatchPrefetcher,
     StopFlag,
     TimeBudget,
     TrainLog,
@@ -78,6 +79,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop after this much wall time (0: no limit)
     schedule_by_time: bool = False  # with max_minutes: the cosine ends when the time does
     rescan_every: int = 100  # re-list the cache (a background generator may add clips)
+    data_workers: int = 0  # processes making batches ahead (0: in the training loop)
     model: TrackerConfig = field(default_factory=TrackerConfig)
     sample: SampleOptions = field(
         default_factory=lambda: SampleOptions(num_frames=12, num_tracks=192))
@@ -101,12 +103,35 @@ def _best_score(log_path: Path) -> float:
     return best
 
 
-def _batch(clips: list[dict], rng: np.random.Generator, cfg: TrainConfig,
-           device: torch.device) -> dict[str, torch.Tensor]:
-    samples = [make_sample(clips[int(rng.integers(len(clips)))], rng, cfg.sample)
-               for _ in range(cfg.batch_size)]
-    out = {k: torch.from_numpy(np.stack([s[k] for s in samples])).to(device)
-           for k in samples[0]}
+class _TrackerBatches:
+    """One batch a call, as numpy arrays (`models.data.make_sample` layout, stacked), and
+    the number of clips listed: `batch_size` samples of one random cached clip, loaded on
+    first use; the cache is re-listed every `rescan_every` calls (a generator may be adding
+    clips)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.loaded: dict[Path, dict] = {}
+        self.paths: list[Path] = []
+        self.calls = 0
+
+    def __call__(self, rng: np.random.Generator) -> tuple[dict[str, np.ndarray], int]:
+        cfg = self.cfg
+        if not self.paths or self.calls % cfg.rescan_every == 0:
+            self.paths = list_cache(cfg.cache_dir)
+            if not self.paths:
+                raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
+        self.calls += 1
+        path = self.paths[int(rng.integers(len(self.paths)))]
+        if path not in self.loaded:
+            self.loaded[path] = load_cached_clip(path)
+        samples = [make_sample(self.loaded[path], rng, cfg.sample) for _ in range(cfg.batch_size)]
+        return {k: np.stack([s[k] for s in samples]) for k in samples[0]}, len(self.paths)
+
+
+def _batch(arrays: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    """A numpy batch as tensors on device, with the query positions gathered."""
+    out = {k: torch.from_numpy(v).to(device) for k, v in arrays.items()}
     qt = out["query_frame"]  # [B, N]
     gather = qt.reshape(qt.shape[0], 1, -1, 1).expand(-1, 1, -1, 2)  # [B, 1, N, 2]
     out["query_xy"] = out["tracks"].gather(1, gather).squeeze(1)  # [B, N, 2]
@@ -178,8 +203,6 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
 
     val_paths = list_cache(cfg.val_dir)[:cfg.val_clips]
     val_clips = [load_cached_clip(p) for p in val_paths]
-    loaded: dict[Path, dict] = {}
-    paths: list[Path] = []
     stop = StopFlag()
     last_ckpt = time.time()
     logf = (out / "log.jsonl").open("a")
@@ -187,16 +210,13 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
     bar = tqdm(total=cfg.steps, initial=step, desc="train", mininterval=30)
     train_log = TrainLog(logf)
     t_start = time.time()
+    batches = _TrackerBatches(cfg)
+    prefetch = (BatchPrefetcher(batches, cfg.data_workers, cfg.seed + step)
+                if cfg.data_workers > 0 else None)
     while step < cfg.steps and not stop.requested and budget.left():
-        if not paths or step % cfg.rescan_every == 0:
-            paths = list_cache(cfg.cache_dir)
-            if not paths:
-                raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
-        path = paths[int(rng.integers(len(paths)))]
-        if path not in loaded:
-            loaded[path] = load_cached_clip(path)
         t0 = time.time()
-        batch = _batch([loaded[path]], rng, cfg, device)
+        arrays, num_clips = prefetch.next() if prefetch else batches(rng)
+        batch = _batch(arrays, device)
         result = track_windows(model, batch["frames"], batch["query_xy"], batch["query_frame"])
         losses = tracking_loss(result, batch["tracks"], batch["visible"], batch["dynamic"],
                                cfg.loss)
@@ -207,7 +227,7 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
         train_log.add(losses, time.time() - t0)
         if step % cfg.log_every == 0:
             row = train_log.write(step=step, lr=scheduler.get_last_lr()[0], grad_norm=grad_norm,
-                                  clips=len(paths), wall_s=time.time() - t_start)
+                                  clips=num_clips, wall_s=time.time() - t_start)
             log.info("step %d loss %.3f coords %.3f vis %.3f dyn %.3f (%.2f s/step)", step,
                      row["total"], row["coords"], row["vis"], row["dyn"], row["step_s"])
         if val_clips and (step % cfg.val_every == 0 or step == cfg.steps):
@@ -227,6 +247,8 @@ def train(cfg: TrainConfig, resume: bool = False, resume_from: str | Path | None
             _save_checkpoint(ckpt_path, model, optimizer, scheduler, step, rng, cfg)
             last_ckpt = time.time()
     bar.close()
+    if prefetch:
+        prefetch.close()
     _save_checkpoint(ckpt_path, model, optimizer, scheduler, step, rng, cfg)
     save_tracker(model, out / "checkpoints" / "weights.pt", step=step)
     logf.close()

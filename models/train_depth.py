@@ -46,6 +46,7 @@ from .checkpoint_io import dataclass_from_dict, save_state_atomic, start_from
 from .data import list_cache, load_cached_clip
 from .depth import DepthNet, DepthNetConfig, predict_depth, save_depth_model
 from .train_loop import (
+    BatchPrefetcher,
     StopFlag,
     TimeBudget,
     TrainLog,
@@ -89,6 +90,7 @@ class DepthTrainConfig:
     log_every: int = 20
     checkpoint_minutes: float = 5.0
     rescan_every: int = 100
+    data_workers: int = 0  # processes making batches ahead (0: in the training loop)
     frames_per_clip: int = 12  # frames of each training clip kept in memory (evenly spaced)
     flip_prob: float = 0.5
     zoom_prob: float = 0.5
@@ -221,6 +223,40 @@ def _load_train_clip(path: Path, keep: int) -> dict[str, np.ndarray]:
                 masks=clip["masks"][idx].astype(bool))
 
 
+class _DepthBatches:
+    """One augmented batch a call: (images, depth, mover masks, clips listed), from random
+    frames of random cached clips, loaded on first use (`frames_per_clip` of each); the
+    cache is re-listed every `rescan_every` calls, as a generator may be adding clips."""
+
+    def __init__(self, cfg: DepthTrainConfig) -> None:
+        self.cfg = cfg
+        self.loaded: dict[Path, dict[str, np.ndarray]] = {}
+        self.paths: list[Path] = []
+        self.calls = 0
+
+    def __call__(self, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        cfg = self.cfg
+        if not self.paths or self.calls % cfg.rescan_every == 0:
+            self.paths = [p for p in list_cache(cfg.cache_dir) if p.exists()]
+            if not self.paths:
+                raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
+        self.calls += 1
+        frames, depths, masks = [], [], []
+        for _ in range(cfg.batch_size):
+            path = self.paths[int(rng.integers(len(self.paths)))]
+            if path not in self.loaded:
+                self.loaded[path] = _load_train_clip(path, cfg.frames_per_clip)
+            clip = self.loaded[path]
+            t = int(rng.integers(len(clip["frames"])))
+            frames.append(clip["frames"][t])
+            depths.append(clip["depth"][t])
+            masks.append(clip["masks"][t])
+        imgs, deps, moving = augment_batch(np.stack(frames), np.stack(depths), rng, cfg,
+                                           np.stack(masks))
+        return imgs, deps, moving, len(self.paths)
+
+
 def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
     """Run (or continue, with resume) training; returns the path of the final weights."""
     out = Path(cfg.out)
@@ -253,32 +289,18 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
         start_from(model, load_depth_model(cfg.init_from), cfg.init_from)
         log.info("fine-tuning from %s", cfg.init_from)
     val_clips = [load_cached_clip(p) for p in list_cache(cfg.val_dir)[:cfg.val_clips]]
-    loaded: dict[Path, dict] = {}
-    paths: list[Path] = []
     stop = StopFlag()
     last_ckpt, t_start = time.time(), time.time()
     logf = (out / "log.jsonl").open("a")
     model.train()
     bar = tqdm(total=cfg.steps, initial=step, desc="train depth", mininterval=30)
     train_log = TrainLog(logf)
+    batches = _DepthBatches(cfg)
+    prefetch = (BatchPrefetcher(batches, cfg.data_workers, cfg.seed + step)
+                if cfg.data_workers > 0 else None)
     while step < cfg.steps and not stop.requested and budget.left():
-        if not paths or step % cfg.rescan_every == 0:
-            paths = [p for p in list_cache(cfg.cache_dir) if p.exists()]
-            if not paths:
-                raise FileNotFoundError(f"no cached clips in {cfg.cache_dir}")
         t0 = time.time()
-        frames, depths, masks = [], [], []
-        for _ in range(cfg.batch_size):
-            path = paths[int(rng.integers(len(paths)))]
-            if path not in loaded:
-                loaded[path] = _load_train_clip(path, cfg.frames_per_clip)
-            clip = loaded[path]
-            t = int(rng.integers(len(clip["frames"])))
-            frames.append(clip["frames"][t])
-            depths.append(clip["depth"][t])
-            masks.append(clip["masks"][t])
-        imgs, deps, moving = augment_batch(np.stack(frames), np.stack(depths), rng, cfg,
-                                           np.stack(masks))
+        imgs, deps, moving, num_clips = prefetch.next() if prefetch else batches(rng)
         pred = model(torch.from_numpy(imgs).to(device))
         weight = None
         if cfg.mover_weight != 1.0:
@@ -293,7 +315,7 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
         train_log.add(losses, time.time() - t0)
         if step % cfg.log_every == 0:
             train_log.write(step=step, lr=scheduler.get_last_lr()[0], grad_norm=grad_norm,
-                            clips=len(paths), wall_s=time.time() - t_start)
+                            clips=num_clips, wall_s=time.time() - t_start)
         if val_clips and (step % cfg.val_every == 0 or step == cfg.steps):
             t_val = time.time()
             scores = validate_depth(model, val_clips, cfg.val_frames)
@@ -308,6 +330,8 @@ def train(cfg: DepthTrainConfig, resume: bool = False) -> Path:
             _save(ckpt_path, model, optimizer, scheduler, step, rng, cfg, best)
             last_ckpt = time.time()
     bar.close()
+    if prefetch:
+        prefetch.close()
     _save(ckpt_path, model, optimizer, scheduler, step, rng, cfg, best)
     # The final (end of the cosine schedule) weights, not best.pt: a few validation clips are
     # too noisy to select on (depth_v1: best.pt at step 2000 was worse on all 24 eval clips).

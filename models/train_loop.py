@@ -7,15 +7,18 @@ from __future__ import annotations
 import json
 import logging
 import math
+import multiprocessing
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import fields, replace
 from typing import IO, Any
 
+import numpy as np
 import torch
 
 __all__ = ["warmup_cosine", "TimeBudget", "adamw_with_schedule", "clipped_step", "StopFlag",
-           "TrainLog", "override_field"]
+           "TrainLog", "BatchPrefetcher", "override_field"]
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +118,55 @@ class TrainLog:
         self.file.flush()
         self.sums, self.count = {}, 0
         return row
+
+
+class BatchPrefetcher:
+    """Training batches made by `make(rng)` in `workers` forked processes, each with its own
+    generator (seeded from `seed` and its index), queued ahead of the trainer: on a GPU the
+    numpy augmentation of one process cannot keep up with the steps.
+
+    Workers only run numpy / OpenCV (forking after CUDA is initialised is safe for them);
+    `make` keeps its own state (a clip cache, a re-listing counter) in each worker.
+    """
+
+    def __init__(self, make: Callable[[np.random.Generator], Any], workers: int, seed: int,
+                 ahead: int = 2) -> None:
+        ctx = multiprocessing.get_context("fork")
+        self._queue = ctx.Queue(maxsize=max(1, ahead * workers))
+        self._procs = [ctx.Process(target=_produce, args=(make, (seed, k), self._queue),
+                                   daemon=True) for k in range(workers)]
+        for proc in self._procs:
+            proc.start()
+
+    def next(self, timeout_s: float = 600.0) -> Any:
+        """The next batch (a worker's error is raised here, with its message)."""
+        item = self._queue.get(timeout=timeout_s)
+        if isinstance(item, _WorkerError):
+            raise RuntimeError(f"batch worker failed: {item.message}")
+        return item
+
+    def close(self) -> None:
+        """Stop the workers."""
+        for proc in self._procs:
+            proc.terminate()
+        for proc in self._procs:
+            proc.join(timeout=10)
+
+
+class _WorkerError:
+    def __init__(self, message: str) -> None:
+        self.message = message
+
+
+def _produce(make: Callable[[np.random.Generator], Any], seed: tuple[int, int], queue) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer handles ^C, then stops us
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # (forked with the trainer's StopFlag)
+    rng = np.random.default_rng(list(seed))
+    try:
+        while True:
+            queue.put(make(rng))
+    except Exception as err:  # noqa: BLE001 - reported to the trainer, which raises it
+        queue.put(_WorkerError(f"{type(err).__name__}: {err}"))
 
 
 def override_field(cfg: Any, item: str) -> Any:

@@ -185,3 +185,14 @@ def test_train_runs_logs_and_resumes(tiny_cache, tmp_path):
                       weights_only=False)["step"] == 2
     with pytest.raises(ValueError, match="network config differs"):
         train(replace(tuned, out=str(tmp_path / "tune3"), model=DepthNetConfig()))
+
+
+def test_train_with_batch_workers(tiny_cache, tmp_path):
+    cfg = DepthTrainConfig(out=str(tmp_path / "run"), steps=3, batch_size=2, val_every=3,
+                           val_clips=1, val_frames=2, log_every=1, frames_per_clip=2,
+                           cache_dir=str(tiny_cache / "train"), val_dir=str(tiny_cache / "eval"),
+                           model=TINY, warmup_steps=1, data_workers=2)
+    train(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3]
+    assert all(r["clips"] == 2 for r in rows if r["kind"] == "train")

@@ -55,3 +55,19 @@ def test_the_training_seeds_skip_the_held_out_ones():
         seeds = [s for a, b in ranges for s in range(a, b)]
         assert len(seeds) == count == len(set(seeds)) and seeds[0] == 0
         assert not any(lo <= s < hi for s in seeds for lo, hi in HELD_OUT_SEEDS)
+
+
+def test_every_round_and_gpu_setting_names_a_real_field():
+    # the GPU settings never run here (device cpu): a typo would cost a lent machine's time
+    from models.device_round import GPU_SETTINGS, ROUND_SETTINGS
+    from models.train import TrainConfig
+    from models.train_depth import DepthTrainConfig
+    from models.train_loop import override_field
+    from models.train_seg import SegTrainConfig
+
+    for part, cls in (("depth", DepthTrainConfig), ("tracker", TrainConfig),
+                      ("segmentation", SegTrainConfig)):
+        cfg = cls()
+        for item in ROUND_SETTINGS[part] + GPU_SETTINGS[part]:
+            cfg = override_field(cfg, item)
+        assert cfg != cls()

@@ -10,6 +10,7 @@ import torch
 
 from models.checkpoint_io import dataclass_from_dict, load_weights, save_state_atomic, save_weights
 from models.train_loop import (
+    BatchPrefetcher,
     StopFlag,
     TimeBudget,
     TrainLog,
@@ -139,3 +140,35 @@ def test_train_log_rows_are_means_since_the_last_row():
     tl.add({"total": torch.tensor(5.0)}, 2.0)
     tl.write(step=3)
     assert [json.loads(x)["total"] for x in buf.getvalue().splitlines()] == [2.0, 5.0]
+
+
+class _Counter:
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, rng):
+        self.calls += 1
+        return float(rng.random()), self.calls
+
+
+class _Broken:
+    def __call__(self, rng):
+        raise FileNotFoundError("no cached clips in nowhere")
+
+
+def test_prefetcher_workers_draw_their_own_streams_and_report_errors():
+    pre = BatchPrefetcher(_Counter(), workers=2, seed=5)
+    try:
+        items = [pre.next(timeout_s=30) for _ in range(8)]
+    finally:
+        pre.close()
+    values = [v for v, _ in items]
+    assert len(set(values)) == len(values)  # two generators, no repeated stream
+    assert max(calls for _, calls in items) >= 4  # each worker keeps its own state
+
+    broken = BatchPrefetcher(_Broken(), workers=1, seed=0)
+    try:
+        with pytest.raises(RuntimeError, match="FileNotFoundError: no cached clips"):
+            broken.next(timeout_s=30)
+    finally:
+        broken.close()
