@@ -3,6 +3,7 @@
     python -m models.device_round --out $OUT [--minutes 6] [--device cuda]
         [--parts depth,tracker,segmentation]
         [--clips 1200] [--workers 14] [--depth-set KEY=VALUE] [--tracker-set KEY=VALUE]
+        [--segmentation-set KEY=VALUE]
 
 A lent machine arrives bare, is counted from its start to its give-back (15 minutes a
 session, 10 a command) and brings back at most 8 files of `$OUT`. So, all at once:
