@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.outputs import atomic_output_dir
+from runtime.outputs import atomic_output_dir, check_output_dir
 
 from .clip import write_clip
 from .generate import DIFFICULTIES, ClipOptions, generate_clip
@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                               dynamic_query_fraction=args.dynamic_fraction,
                               photometric=not args.no_photometric)
         options.check()
+        check_output_dir(args.out)  # before the clip is generated, not after
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

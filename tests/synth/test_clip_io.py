@@ -45,7 +45,9 @@ def test_cli_writes_every_file(tmp_path):
 
 def test_cli_refuses_bad_input_without_traceback(tmp_path):
     (tmp_path / "taken").mkdir()
+    (tmp_path / "afile").write_text("x")
     for args in (["--seed", "1", str(tmp_path / "taken")],
+                 ["--seed", "1", str(tmp_path / "afile" / "out")],
                  ["--seed", "1", "--size", "big", str(tmp_path / "x")],
                  ["--seed", "1", "--frames", "1", str(tmp_path / "y")]):
         done = subprocess.run([sys.executable, "-m", "synth", *args], capture_output=True,
