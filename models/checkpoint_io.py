@@ -16,8 +16,8 @@ from typing import Any, TypeVar
 
 import torch
 
-__all__ = ["dataclass_from_dict", "save_weights", "load_weights", "start_from",
-           "save_state_atomic"]
+__all__ = ["dataclass_from_dict", "save_weights", "network_from_state", "load_weights",
+           "start_from", "save_state_atomic"]
 
 C = TypeVar("C")
 
@@ -48,13 +48,19 @@ def save_weights(model: torch.nn.Module, path: str | Path, **extra: Any) -> None
     torch.save(dict(config=asdict(model.config), model=model.state_dict(), **extra), path)
 
 
-def load_weights(path: str | Path, model_cls: Callable[[Any], torch.nn.Module],
-                 config_cls: type) -> torch.nn.Module:
-    """The network saved at path (a weights file or a training checkpoint), in eval mode."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+def network_from_state(state: Mapping[str, Any], model_cls: Callable[[Any], torch.nn.Module],
+                       config_cls: type) -> torch.nn.Module:
+    """The network of a loaded weights file or training checkpoint, in eval mode."""
     model = model_cls(dataclass_from_dict(config_cls, state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()
+
+
+def load_weights(path: str | Path, model_cls: Callable[[Any], torch.nn.Module],
+                 config_cls: type) -> torch.nn.Module:
+    """The network saved at path (a weights file or a training checkpoint), in eval mode."""
+    return network_from_state(torch.load(path, map_location="cpu", weights_only=False),
+                              model_cls, config_cls)
 
 
 def start_from(model: torch.nn.Module, init: torch.nn.Module, source: str | Path) -> None:

@@ -155,14 +155,13 @@ def run_round(out: Path, parts: list[str], minutes: float, device: str, clips: i
             os.killpg(generator.pid, signal.SIGTERM)  # the shell and its generator runs
         generator.wait(timeout=60)
     record["clips_at_end"] = len(list_cache(cache / TRAIN_CACHE))
+    import torch  # here, not at the top: the trainers are what needs it, in their processes
     for part in parts:
         run = work / part
         state = run / "checkpoints" / "last.pt"  # also loads as a network; resumable
         entry = record["runs"][part]
         entry["weights"] = state.exists()
         if state.exists():
-            import torch
-
             entry["steps"] = int(torch.load(state, map_location="cpu", weights_only=False)["step"])
             shutil.copy(state, out / f"{part}_last.pt")
         if (run / "log.jsonl").exists():

@@ -1,6 +1,7 @@
 """What the three training scripts (tracker, depth, segmentation) share: the learning-rate
-schedule (by steps, or by the wall time of a budget), a clipped optimizer step and a stop
-flag raised by SIGTERM / SIGINT."""
+schedule (by steps, or by the wall time of a budget), the optimizer, a clipped step, a stop
+flag raised by SIGTERM / SIGINT, the log's training rows, batches made ahead in worker
+processes, and `key=value` config overrides."""
 
 from __future__ import annotations
 

@@ -46,7 +46,7 @@ from tqdm import tqdm
 from runtime.seg_features import sample_depth, track_features
 from runtime.segmentation import fuse_dynamic
 
-from .checkpoint_io import dataclass_from_dict, save_state_atomic
+from .checkpoint_io import dataclass_from_dict, network_from_state, save_state_atomic
 from .data import list_cache, load_cached_clip
 from .segmentation import SegConfig, SegmentationHead, save_segmenter
 from .train_loop import StopFlag, TimeBudget, clipped_step, override_field, warmup_cosine
@@ -469,10 +469,8 @@ def fit_fusion(run: str | Path, num_clips: int = 16, depth: str = "gt_corrupt",
     run = Path(run)
     ckpt = run / "checkpoints" / "last.pt"
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    model = SegmentationHead(dataclass_from_dict(SegConfig, state["config"]))
-    model.load_state_dict(state["model"])
-    model.eval()
-    cfg = SegTrainConfig(**state.get("train_config", {}))
+    model = network_from_state(state, SegmentationHead, SegConfig)
+    cfg = dataclass_from_dict(SegTrainConfig, state.get("train_config", {}))
     paths = list_cache(cfg.cache_dir)[-num_clips:]
 
     def run_head(features, visible):
@@ -542,8 +540,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.release:
         state = torch.load(Path(args.out) / "checkpoints" / "last.pt", map_location="cpu",
                            weights_only=False)
-        model = SegmentationHead(SegConfig(**state["config"]))
-        model.load_state_dict(state["model"])
+        model = network_from_state(state, SegmentationHead, SegConfig)
         save_segmenter(model, args.release, step=state["step"],
                        train_config=state.get("train_config"))
         return 0
