@@ -84,6 +84,15 @@ def _print_summary(result, out: Path) -> None:
               f"reconstruction ran from {hyp['start_px'][0]:.0f} and {hyp['start_px'][1]:.0f} "
               f"px and kept the one that fits every static track better (ended at "
               f"{hyp['focal_px'][kept]:.0f} px against {hyp['focal_px'][1 - kept]:.0f} px)")
+    retry = s.get("sfm_retry")
+    if retry and retry["kept"]:
+        first = {"pure_rotation": "found no camera translation",
+                 "error": "reconstructed nothing"}.get(
+            retry["first_status"],
+            f"registered {retry['first_registered']} of {s['frames']} frames")
+        print(f"note: the first reconstruction {first}; a second one with relaxed frame-pair "
+              f"thresholds registered {retry['retry_registered']} of {s['frames']} and was "
+              "kept (such paths are less certain: check the camera path in preview.png)")
     if s.get("static_cloud") == "sfm_points":
         print("note: no frame's depth fits the reconstruction; the static cloud is the "
               "triangulated tracks only")

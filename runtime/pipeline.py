@@ -336,6 +336,13 @@ class Pipeline:
         if rec.stats.get("focal_held"):  # BA's free focal left the plausible range
             info["focal_held_free_fov_deg"] = [round(h["fov_deg"], 2)
                                                for h in rec.stats["focal_held"]]
+        if rec.stats.get("retry"):  # the first SfM run failed; see sfm.retry
+            retry = rec.stats["retry"]
+            info["sfm_retry"] = {"kept": retry["kept"], "first_status": retry["first"]["status"],
+                                 "first_registered": retry["first"]["registered"],
+                                 "retry_status": retry["status"],
+                                 "retry_registered": retry["registered"],
+                                 "seconds": round(retry["seconds"], 3)}
         if rec.stats.get("focal_hypotheses"):  # the SfM also ran from a second focal
             info["sfm_focal_hypotheses"] = _focal_hypotheses_in(
                 rec.stats["focal_hypotheses"], input_size[0] / read_size[0])

@@ -17,6 +17,10 @@ When the focal search's scores have a second basin nearly as good as the best, s
 run from both focals and the run fitting every static observation better is kept
 (sfm.focal_hypotheses).
 
+A run that ends rotation-only, registers under 80 % of the frames or finds no verified
+pair runs once more with relaxed view-graph thresholds, kept when it gives a camera path
+over 80 % of the frames (sfm.retry).
+
 `PipelineOptions.skip` names stages to skip: self_calibration (use the focal prior),
 triangulation (BA starts from the positioning points), bundle_adjustment. The others are
 needed by every later stage.
@@ -54,6 +58,7 @@ from sfm.global_positioning import GlobalPositioningOptions, PositioningResult, 
 from sfm.inputs import InputOptions, parse_intrinsics, prepare_tracks, static_mask
 from sfm.keyframes import KeyframeOptions, keyframe_indices, register_by_pnp
 from sfm.parallel import BackgroundJob, can_fork, in_worker, parallel_map
+from sfm.retry import RetryOptions, needs_retry, relaxed_options, retry_is_better
 from sfm.rotation_averaging import RotationAveragingOptions, average_rotations
 from sfm.scene import Camera, Observations, Reconstruction, TrackSet, ViewGraph
 from sfm.self_calibration import SelfCalibrationOptions, estimate_focal
@@ -232,6 +237,9 @@ class PipelineOptions:
     #: processes for the focal search's candidates and the view graph's pairs (forked, see
     #: sfm.parallel; 1: this process only). The result does not depend on it.
     workers: int = 1
+    #: a run that ends rotation-only or registers too few frames runs once more with
+    #: relaxed view-graph thresholds (sfm.retry)
+    retry: RetryOptions = field(default_factory=RetryOptions)
 
     def to_dict(self) -> dict:
         """JSON-ready nested dict of every option."""
@@ -304,11 +312,12 @@ def reconstruct(
         options: stage options; defaults to `PipelineOptions()`.
         progress: progress(stage, fraction) callback; returning False stops the run.
     Returns:
-        A Reconstruction (see its `status`: 'ok', 'pure_rotation' or 'static_camera').
+        A Reconstruction (see its `status`: 'ok', 'pure_rotation' or 'static_camera';
+        `stats['retry']` when a second run with relaxed thresholds was tried, sfm.retry).
     Raises:
         SfmInputError: unusable input (shapes, NaN, out-of-image points, too few frames or
             static tracks).
-        SfmError: nothing could be reconstructed (no verified frame pair).
+        SfmError: nothing could be reconstructed (no verified frame pair, retry included).
         SfmCancelled: the progress callback returned False.
     """
     opts = options or PipelineOptions()
@@ -317,21 +326,91 @@ def reconstruct(
         raise ValueError(f"self_calibration_method must be one of {SELF_CALIBRATION_METHODS}, "
                          f"got {opts.self_calibration_method!r}")
     with blas_threads(opts.max_blas_threads):
-        attempt: dict = {}
-        if opts.max_full_frames > 0 and np.ndim(tracks) == 3 and (
-                np.shape(tracks)[1] > opts.max_full_frames):
-            start = time.perf_counter()
-            rec = _reconstruct_keyframes(tracks, visible, image_size, static_weight,
-                                         intrinsics, opts, progress, attempt)
-            if rec is not None:
-                return rec
-            attempt["seconds"] = time.perf_counter() - start
-        rec = _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
-                           progress)
-        if attempt:  # what the keyframes cost before this run on every frame
-            rec.stats["keyframe_attempt"] = attempt
-            rec.timings_s = {"keyframe_attempt": attempt["seconds"], **rec.timings_s}
+        start = time.perf_counter()
+        try:
+            rec, error = _reconstruct_any(tracks, visible, image_size, static_weight,
+                                          intrinsics, opts, progress), None
+        except (SfmInputError, SfmCancelled):
+            raise
+        except SfmError as err:  # no verified pair: the relaxed thresholds may find some
+            rec, error = None, err
+        if not needs_retry(rec, opts.retry):
+            if rec is None:
+                raise error
+            return rec
+        return _retry(rec, error, time.perf_counter() - start, tracks, visible, image_size,
+                      static_weight, intrinsics, opts, progress)
+
+
+def _retry(rec: Reconstruction | None, error: SfmError | None, first_seconds: float,
+           tracks, visible, image_size, static_weight, intrinsics, opts: PipelineOptions,
+           progress: ProgressCallback | None) -> Reconstruction:
+    """The run again with relaxed thresholds (sfm.retry): the retry's reconstruction when
+    it is better, else the first (or the first's error); stats['retry'] says what ran."""
+    first = ({"status": "error", "registered": 0, "message": str(error)} if rec is None else
+             {"status": rec.status, "registered": int(rec.registered.sum()),
+              "message": rec.message})
+    logger.info("the run gave %s: trying again with relaxed view-graph thresholds",
+                first["status"])
+    start = time.perf_counter()
+    try:
+        again = _reconstruct_any(tracks, visible, image_size, static_weight, intrinsics,
+                                 relaxed_options(opts), progress)
+    except SfmCancelled:
+        raise
+    except SfmError as err:
+        again, retry_error = None, str(err)
+    else:
+        retry_error = None
+    seconds = time.perf_counter() - start
+    kept = again is not None and retry_is_better(again, opts.retry)
+    info = {"first": first, "seconds": seconds, "kept": kept,
+            "status": "error" if again is None else again.status,
+            "registered": 0 if again is None else int(again.registered.sum())}
+    if retry_error is not None:
+        info["message"] = retry_error
+    if not kept:
+        if rec is None:
+            raise error
+        rec.stats["retry"] = info
+        rec.timings_s = {**rec.timings_s, "retry": seconds}
         return rec
+    again.stats["retry"] = info
+    again.timings_s = {"first_attempt": first_seconds, **again.timings_s}
+    again.message += (f" (a second run with relaxed pair thresholds; the first gave "
+                      f"{_first_outcome(first, again.num_frames)})")
+    return again
+
+
+def _first_outcome(first: dict, num_frames: int) -> str:
+    """What the first run gave, for the message of a kept retry."""
+    if first["status"] == "pure_rotation":
+        return "no camera translation"
+    if first["status"] == "error":
+        return "no reconstruction"
+    return f"{first['registered']}/{num_frames} frames"
+
+
+def _reconstruct_any(tracks, visible, image_size, static_weight, intrinsics,
+                     opts: PipelineOptions, progress: ProgressCallback | None
+                     ) -> Reconstruction:
+    """One run: on keyframes for a long clip (every frame when they give no 3D
+    reconstruction), else on every frame."""
+    attempt: dict = {}
+    if opts.max_full_frames > 0 and np.ndim(tracks) == 3 and (
+            np.shape(tracks)[1] > opts.max_full_frames):
+        start = time.perf_counter()
+        rec = _reconstruct_keyframes(tracks, visible, image_size, static_weight,
+                                     intrinsics, opts, progress, attempt)
+        if rec is not None:
+            return rec
+        attempt["seconds"] = time.perf_counter() - start
+    rec = _reconstruct(tracks, visible, image_size, static_weight, intrinsics, opts,
+                       progress)
+    if attempt:  # what the keyframes cost before this run on every frame
+        rec.stats["keyframe_attempt"] = attempt
+        rec.timings_s = {"keyframe_attempt": attempt["seconds"], **rec.timings_s}
+    return rec
 
 
 def _reconstruct_keyframes(tracks, visible, image_size, static_weight, intrinsics,
@@ -574,7 +653,8 @@ def _reconstruct_at(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sour
             flows = np.array([p.flow_px for p in graph.pairs if np.isfinite(p.flow_px)])
             max_flow = float(flows.max()) if flows.size else 0.0
             stats["max_pair_flow_px"] = max_flow
-            if max_flow < opts.motion.max_static_flow_px:
+            # no pair measured (too few tracks in common) is no evidence of a still camera
+            if flows.size and max_flow < opts.motion.max_static_flow_px:
                 return _static_result(ts, camera, focal_source, graph, run, stats)
             if not valid:
                 raise SfmError(f"no frame pair passed the two-view checks ({len(graph.pairs)} "

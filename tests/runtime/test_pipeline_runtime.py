@@ -164,48 +164,55 @@ def test_depth_against_the_reconstruction_is_flagged_and_the_cloud_kept(easy_cli
     assert not easy_result.depth_suspect  # no depth: nothing to disagree with
 
 
-def test_a_held_focal_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
-    # the SfM holds a focal that BA took out of the plausible range (sfm's own test makes
-    # it happen); here: that the run's summary and the CLI's note say so
+def _run_with_sfm_stats(clip, monkeypatch, capsys, out_dir, stats: dict):
+    """The pipeline on the clip's first 16 frames with these entries added to the SfM's
+    stats (sfm's own tests make them happen), and what the CLI's summary prints."""
     import sfm
     from runtime.cli import _print_summary
 
     real = sfm.reconstruct
 
-    def holding(*args, **kwargs):
+    def with_stats(*args, **kwargs):
         rec = real(*args, **kwargs)
-        rec.stats["focal_held"] = [{"start_px": rec.camera.fx, "free_ba_px": 4659.4,
-                                    "fov_deg": 7.8734}]
+        rec.stats.update(stats)
         return rec
 
-    monkeypatch.setattr(sfm, "reconstruct", holding)
-    result = _lk_pipeline(fuse=False).run(easy_clip.frames[:16], fps=24, progress=False)
-    assert result.summary()["focal_held_free_fov_deg"] == [7.87]
-    _print_summary(result, tmp_path)
-    assert "a 7.9 deg view, outside the plausible range" in capsys.readouterr().out
+    monkeypatch.setattr(sfm, "reconstruct", with_stats)
+    result = _lk_pipeline(fuse=False).run(clip.frames[:16], fps=24, progress=False)
+    _print_summary(result, out_dir)
+    return result.summary(), capsys.readouterr().out
+
+
+def test_a_held_focal_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
+    # the SfM holds a focal that BA took out of the plausible range
+    summary, out = _run_with_sfm_stats(easy_clip, monkeypatch, capsys, tmp_path, {
+        "focal_held": [{"start_px": 300.0, "free_ba_px": 4659.4, "fov_deg": 7.8734}]})
+    assert summary["focal_held_free_fov_deg"] == [7.87]
+    assert "a 7.9 deg view, outside the plausible range" in out
 
 
 def test_a_second_focal_hypothesis_is_reported(easy_clip, monkeypatch, capsys, tmp_path):
-    # the SfM ran from two focals (sfm's own tests make it happen); here: that the run's
-    # summary and the CLI's note say so
-    import sfm
-    from runtime.cli import _print_summary
-
-    real = sfm.reconstruct
-
-    def two_basins(*args, **kwargs):
-        rec = real(*args, **kwargs)
-        rec.stats["focal_hypotheses"] = {"start_px": [166.3, 520.8],
-                                         "focal_px": [182.6, 305.0], "status": ["ok", "ok"],
-                                         "scores": [0.6158, 0.4876], "kept": 1}
-        return rec
-
-    monkeypatch.setattr(sfm, "reconstruct", two_basins)
-    result = _lk_pipeline(fuse=False).run(easy_clip.frames[:16], fps=24, progress=False)
-    assert result.summary()["sfm_focal_hypotheses"]["kept"] == 1
-    _print_summary(result, tmp_path)
-    out = capsys.readouterr().out
+    # the SfM ran from two focals
+    summary, out = _run_with_sfm_stats(easy_clip, monkeypatch, capsys, tmp_path, {
+        "focal_hypotheses": {"start_px": [166.3, 520.8], "focal_px": [182.6, 305.0],
+                             "status": ["ok", "ok"], "scores": [0.6158, 0.4876], "kept": 1}})
+    assert summary["sfm_focal_hypotheses"]["kept"] == 1
     assert "ran from 166 and 521 px" in out and "ended at 305 px against 183 px" in out
+
+
+@pytest.mark.parametrize(("first", "said"), [("pure_rotation", "found no camera translation"),
+                                             ("ok", "registered 7 of 16 frames")])
+def test_a_kept_retry_is_reported(easy_clip, monkeypatch, capsys, tmp_path, first, said):
+    # the SfM's first run failed and its relaxed retry (sfm.retry) was kept
+    retry = {"first": {"status": first, "registered": 7, "message": "..."}, "seconds": 1.25,
+             "kept": True, "status": "ok", "registered": 15}
+    summary, out = _run_with_sfm_stats(easy_clip, monkeypatch, capsys, tmp_path,
+                                       {"retry": retry})
+    assert summary["sfm_retry"] == {"kept": True, "first_status": first, "first_registered": 7,
+                                    "retry_status": "ok", "retry_registered": 15,
+                                    "seconds": 1.25}
+    assert f"note: the first reconstruction {said}; a second one" in out
+    assert "registered 15 of 16 and was kept" in out
 
 
 def test_tracks_the_sfm_finds_moving_become_dynamic(easy_clip, monkeypatch, tmp_path):

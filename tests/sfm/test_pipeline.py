@@ -31,7 +31,7 @@ def test_noiseless_scene_is_exact(motion):
     assert rot < 0.01 and cmax < 1e-3
     assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=1e-3)
     assert rec.focal_source == "self_calibrated"
-    assert list(rec.timings_s) == list(STAGES)
+    assert list(rec.timings_s) == list(STAGES) and "retry" not in rec.stats
     static_pts = rec.point_inlier & ~clip.dynamic
     assert static_pts.sum() > 0.8 * (~clip.dynamic).sum()
     assert np.nanmedian(rec.point_error_px[static_pts]) < 0.01
@@ -76,6 +76,9 @@ def test_pure_rotation_is_flagged():
     rel_gt = np.swapaxes(R_gt[0], 0, 1) @ R_gt[-1]
     assert rotation_angle_deg(rel_est.T @ rel_gt) < 0.2
     assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=0.03)
+    # the relaxed retry (sfm.retry) ran, found no translation either, and was not kept
+    assert rec.stats["retry"]["kept"] is False
+    assert rec.stats["retry"]["status"] == "pure_rotation" and "retry" in rec.timings_s
 
 
 def test_static_camera_is_flagged():
@@ -412,13 +415,14 @@ def test_a_failed_best_basin_run_leaves_the_second_basin_run(monkeypatch):
     assert calls == [0.8 * clip.K[0, 0], clip.K[0, 0]]
     assert rec.status == "ok" and rec.stats["focal_hypotheses"]["kept"] == 1
     assert rec.stats["focal_hypotheses"]["first_failed"] == "spoiled run 1"
-    # both fail: the best basin's error is the one reported
+    # both fail: the best basin's error is the one reported, after the relaxed retry
+    # (sfm.retry), whose two basin runs fail too
     calls.clear()
     monkeypatch.setattr(pipeline, "_reconstruct_at",
                         lambda *args: first_fails(*args, fail_all=True))
     with pytest.raises(SfmError, match="spoiled run 1"):
         _run(clip)
-    assert len(calls) == 2
+    assert len(calls) == 4
 
 
 def test_isolated_frames_are_the_few_cameras_far_from_all_others():
