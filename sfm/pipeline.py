@@ -310,7 +310,8 @@ def reconstruct(
         intrinsics: known camera as a Camera, (fx, fy, cx, cy) or a 3x3 K; None: the focal
             length is estimated and the principal point is the image centre.
         options: stage options; defaults to `PipelineOptions()`.
-        progress: progress(stage, fraction) callback; returning False stops the run.
+        progress: progress(stage, fraction) callback; returning False stops the run. A
+            retry's stages are named '<stage> (retry)'.
     Returns:
         A Reconstruction (see its `status`: 'ok', 'pure_rotation' or 'static_camera';
         `stats['retry']` when a second run with relaxed thresholds was tried, sfm.retry).
@@ -353,9 +354,11 @@ def _retry(rec: Reconstruction | None, error: SfmError | None, first_seconds: fl
     logger.info("the run gave %s: trying again with relaxed view-graph thresholds",
                 first["status"])
     start = time.perf_counter()
+    shown = None if progress is None else (
+        lambda stage, fraction: progress(f"{stage} (retry)", fraction))
     try:
         again = _reconstruct_any(tracks, visible, image_size, static_weight, intrinsics,
-                                 relaxed_options(opts), progress)
+                                 relaxed_options(opts), shown)
     except SfmCancelled:
         raise
     except SfmError as err:

@@ -55,8 +55,11 @@ def test_a_clip_with_few_tracks_in_common_is_rescued_by_the_retry():
     with pytest.raises(SfmError, match="no frame pair"):
         reconstruct(xy, visible, clip.image_size,
                     options=PipelineOptions(retry=RetryOptions(enabled=False)))
-    rec = reconstruct(xy, visible, clip.image_size)
+    stages = []
+    rec = reconstruct(xy, visible, clip.image_size,
+                      progress=lambda stage, fraction: stages.append(stage))
     assert rec.status == "ok" and rec.registered.all()
+    assert stages[0] == "self_calibration" and stages[-1] == "final_triangulation (retry)"
     assert rec.camera.fx == pytest.approx(clip.K[0, 0], rel=0.05)
     retry = rec.stats["retry"]
     assert retry["kept"] and retry["first"]["status"] == "error"
