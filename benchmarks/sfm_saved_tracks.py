@@ -10,7 +10,8 @@ dynamic probabilities and decisions, weighed as `runtime.pipeline.sfm_static_wei
 and the clip's GT trajectory. `--set` overrides `sfm.PipelineOptions` fields (nested with
 dots, values as JSON: `--set bundle_adjustment.inner_point_iterations=1`). Reported per clip
 and in total: status, registered frames, ATE / ATE % of the GT extent (Sim(3), as
-`benchmarks/end_to_end.py`), failure (< 80 % registered), focal, SfM and BA seconds.
+`benchmarks/end_to_end.py`), failure (< 80 % registered), focal, SfM and BA seconds, and
+whether the SfM ran a second time with relaxed thresholds (`sfm.retry`) and kept it.
 
 The labels saved are the segmentation's, before the SfM's relabel (`PipelineOptions.relabel`
 in `runtime`): a rerun with the same code repeats the run's SfM. Files saved before the
@@ -53,7 +54,7 @@ __all__ = ["apply_overrides", "load_saved", "run_saved", "summarise"]
 COLUMNS: list[Column] = [
     ("clip", "clip", ""), ("status", "status", ""), ("registered", "registered", ""),
     ("ate_pct", "ATE %", ".2f"), ("failed", "failed", ""), ("focal_px", "focal px", ".1f"),
-    ("sfm_s", "SfM s", ".1f"), ("ba_s", "BA s", ".1f"),
+    ("sfm_s", "SfM s", ".1f"), ("ba_s", "BA s", ".1f"), ("retry", "retry", ""),
 ]
 
 
@@ -82,7 +83,7 @@ def run_saved(saved: dict[str, Any], options: PipelineOptions) -> dict[str, Any]
         return row
     row.update(status=rec.status, sfm_s=time.perf_counter() - start,
                ba_s=rec.timings_s.get("bundle_adjustment"), focal_px=float(rec.camera.fx),
-               timings_s=dict(rec.timings_s))
+               timings_s=dict(rec.timings_s), retry=_retry_outcome(rec.stats.get("retry")))
     reg = np.flatnonzero(rec.registered)
     if saved["gt_tum"]:
         gt_t, gt_poses = read_tum(saved["gt_tum"])
@@ -91,6 +92,13 @@ def run_saved(saved: dict[str, Any], options: PipelineOptions) -> dict[str, Any]
         row.update(registered=f"{len(reg)}/{rec.num_frames}",
                    failed=bool(len(reg) < MIN_REGISTERED_FRACTION * rec.num_frames))
     return row
+
+
+def _retry_outcome(info: dict[str, Any] | None) -> str:
+    """'kept' / 'not kept' for a run the SfM tried again (sfm.retry), '-' for one it did not."""
+    if info is None:
+        return "-"
+    return "kept" if info.get("kept") else "not kept"
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:

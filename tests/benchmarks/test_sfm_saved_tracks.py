@@ -11,7 +11,7 @@ import pytest
 
 from benchmarks.common import BenchmarkError
 from benchmarks.end_to_end import save_tracks
-from benchmarks.sfm_saved_tracks import apply_overrides, load_saved, main
+from benchmarks.sfm_saved_tracks import _retry_outcome, apply_overrides, load_saved, main
 from sfm.pipeline import PipelineOptions
 from sfm.synthetic import make_synthetic_clip
 from sfm.tum import write_tum
@@ -61,5 +61,12 @@ def test_a_saved_clip_is_reconstructed_and_scored(tmp_path):
     (row,) = report["rows"]
     assert row["status"] == "ok" and row["registered"] == "12/12" and not row["failed"]
     assert row["ate_pct"] < 2.0
+    assert row["retry"] == "-"  # a clean run is not tried again
     assert report["totals"]["clips"] == 1 and report["totals"]["failures"] == 0
     assert main([str(tmp_path / "empty")]) == 2  # nothing saved there: one clear error
+
+
+def test_the_retry_column_says_whether_a_second_run_was_kept():
+    assert _retry_outcome(None) == "-"
+    assert _retry_outcome(dict(kept=True, status="ok")) == "kept"
+    assert _retry_outcome(dict(kept=False, status="pure_rotation")) == "not kept"
