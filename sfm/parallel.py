@@ -147,10 +147,15 @@ class BackgroundJob:
         """Whether fn runs in a child process."""
         return self._process is not None
 
-    def result(self) -> Any:
-        """fn's return value (its exception is raised here)."""
+    def result(self, waiting: Callable[[], None] | None = None, every_s: float = 0.5) -> Any:
+        """fn's return value (its exception is raised here). While a forked child is still
+        at work, waiting() is called every every_s seconds (progress, cancellation); what
+        it raises ends the wait and leaves the child running for `cancel()`."""
         if self._process is None:
             return self._fn()
+        if waiting is not None:
+            while not self._conn.poll(every_s):
+                waiting()
         try:
             outcome = self._conn.recv()
         except EOFError:  # the child died without a word (killed, out of memory)

@@ -94,6 +94,9 @@ logger = logging.getLogger(__name__)
 STAGES = ("self_calibration", "view_graph", "rotation_averaging", "global_positioning",
           "triangulation", "bundle_adjustment", "final_triangulation")
 SKIPPABLE_STAGES = ("self_calibration", "triangulation", "bundle_adjustment")
+#: what progress reports while the best basin's run waits for the second basin's
+#: (sfm.focal_hypotheses), which runs in a forked child without progress of its own
+SECOND_BASIN_WAIT = "waiting for the second focal basin's run"
 SELF_CALIBRATION_METHODS = ("focal_search", "two_view")
 
 #: progress(stage, fraction in [0, 1]); returning False stops the run (SfmCancelled)
@@ -258,6 +261,14 @@ class _Run:
     def report(self, fraction: float) -> None:
         if self.progress is not None and self.progress(self._stage, float(fraction)) is False:
             raise SfmCancelled(f"stopped by the progress callback during {self._stage}")
+
+    def report_as(self, label: str, fraction: float) -> None:
+        """Progress under a label that is not a stage (a wait between stages)."""
+        stage, self._stage = self._stage, label
+        try:
+            self.report(fraction)
+        finally:
+            self._stage = stage
 
     def stage(self, name: str):
         run = self
@@ -530,7 +541,10 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
         first = _attempt_at(ts, static, camera, given, run_opts, run, stats)
         # a first run without a 3D path has nothing to compare with: the second is dropped
         if isinstance(first, SfmError) or first.status == "ok":
-            second, second_timings = background.result()
+            # the child reports no progress: say what is awaited, and let a progress
+            # callback cancel meanwhile (the demo clip: 22 s of waiting)
+            second, second_timings = background.result(
+                waiting=lambda: run.report_as(SECOND_BASIN_WAIT, 0.0))
             if forking:  # the child's stage seconds count too, as when the runs take turns
                 for name, seconds in second_timings.items():
                     run.timings[name] = run.timings.get(name, 0.0) + seconds

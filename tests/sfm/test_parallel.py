@@ -101,6 +101,27 @@ def test_cancel_stops_a_running_background_job():
     job.cancel()  # twice is harmless
 
 
+@pytest.mark.skipif(not can_fork(), reason="needs fork")
+def test_the_wait_for_a_background_job_calls_back_and_can_be_ended_by_it():
+    calls = []
+    job = BackgroundJob(lambda: time.sleep(0.5) or 7)
+    assert job.result(waiting=lambda: calls.append(1), every_s=0.05) == 7
+    assert len(calls) >= 3  # the child slept 0.5 s: called about every 0.05 s meanwhile
+
+    class Stop(Exception):
+        pass
+
+    def stop() -> None:
+        raise Stop
+
+    job = BackgroundJob(lambda: time.sleep(60))
+    start = time.perf_counter()
+    with pytest.raises(Stop):
+        job.result(waiting=stop, every_s=0.05)
+    job.cancel()  # the child the ended wait left running
+    assert time.perf_counter() - start < 10
+
+
 def test_a_slow_caller_is_not_buried_in_results_computed_ahead():
     import multiprocessing
 

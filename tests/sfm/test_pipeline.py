@@ -13,6 +13,7 @@ from sfm import (
     reconstruct,
 )
 from sfm.geometry import rotation_angle_deg
+from sfm.parallel import can_fork
 from sfm.synthetic import corrupt_tracks, make_synthetic_clip
 
 
@@ -386,6 +387,50 @@ def test_the_two_basin_runs_side_by_side_give_the_serial_result(monkeypatch):
     # the child's stage seconds are counted: BA ran in both runs
     assert side.timings_s["bundle_adjustment"] > 0 and set(side.timings_s) == set(
         serial.timings_s)
+
+
+def _slow_second_basin(monkeypatch, second_px: float) -> dict:
+    """The second basin's run (from second_px) made to start late: by the returned dict's
+    'delay_s' seconds."""
+    import time
+
+    import sfm.pipeline as pipeline
+
+    attempt, delay = pipeline._attempt_at, {"delay_s": 0.0}
+
+    def slow(ts, static, camera, *rest):
+        if camera.fx == second_px:
+            time.sleep(delay["delay_s"])
+        return attempt(ts, static, camera, *rest)
+
+    monkeypatch.setattr(pipeline, "_attempt_at", slow)
+    return delay
+
+
+@pytest.mark.skipif(not can_fork(), reason="the second basin runs beside only when forked")
+def test_the_wait_for_the_second_basin_reports_progress_and_can_be_cancelled(monkeypatch):
+    import time
+
+    from sfm.pipeline import SECOND_BASIN_WAIT
+
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    _search_with_two_basins(monkeypatch, 0.75 * clip.K[0, 0], clip.K[0, 0])
+    delay = _slow_second_basin(monkeypatch, clip.K[0, 0])
+    delay["delay_s"] = 3.0
+    seen = []
+    rec = _run(clip, options=PipelineOptions(workers=2),
+               progress=lambda stage, fraction: seen.append(stage))
+    assert rec.status == "ok" and rec.stats["focal_hypotheses"]["status"] == ["ok", "ok"]
+    assert SECOND_BASIN_WAIT in seen
+    # the labels between the stages' own: the wait comes after the first run's stages
+    assert seen.index(SECOND_BASIN_WAIT) > seen.index("final_triangulation")
+
+    delay["delay_s"] = 60.0
+    start = time.perf_counter()
+    with pytest.raises(SfmCancelled):
+        _run(clip, options=PipelineOptions(workers=2),
+             progress=lambda stage, fraction: stage != SECOND_BASIN_WAIT)
+    assert time.perf_counter() - start < 30  # not the 60 s the second run sleeps
 
 
 def test_no_second_run_without_a_second_basin_within_the_ratio(monkeypatch):
