@@ -19,3 +19,7 @@ class SfmCancelled(SfmError):
 
 class PositioningCollapsed(SfmError):
     """Global positioning found no translation the tracks support (points on the cameras)."""
+
+
+class SecondBasinAbandoned(SfmError):
+    """The focal search's second basin's run headed for the best basin: it would repeat it."""

@@ -50,7 +50,13 @@ from sfm.bundle_adjustment import (
     bundle_adjust,
     principal_point_std_px,
 )
-from sfm.errors import PositioningCollapsed, SfmCancelled, SfmError, SfmInputError
+from sfm.errors import (
+    PositioningCollapsed,
+    SecondBasinAbandoned,
+    SfmCancelled,
+    SfmError,
+    SfmInputError,
+)
 from sfm.focal_hypotheses import alternative_focal, fit_errors_sq, hypothesis_scores
 from sfm.focal_search import FocalSearchOptions, search_focal
 from sfm.geometry import bearings_from_pixels, camera_centers, posed_frames, poses_from_rt
@@ -143,6 +149,9 @@ class PipelineOptions:
     #: 305 px; the run from 521 px ends at +0.2 %. The other seven clips' second basins
     #: score 1.8x (clip 3) and 2.3x (clip 0) their best, or there is none.
     focal_second_basin_max_score_ratio: float = 1.5
+    #: the second basin's run stops when its first BA moves the focal nearer the best
+    #: basin's start than its own (it would repeat the best basin's run, slowly)
+    focal_second_basin_abandon: bool = True
     #: the two runs are compared on at most this many observations (every k-th track)
     focal_hypothesis_max_observations: int = 100_000
     #: 'focal_search' (candidates scored by a subset reconstruction, see sfm.focal_search)
@@ -516,10 +525,20 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
     """Stages 2-7 from the self-calibrated camera and again from the focal search's second
     basin (alternative_px); the run that fits every static observation better is kept."""
     second_camera = Camera.centred(ts.width, ts.height, alternative_px)
-    second_stats = copy.deepcopy(stats)
-    # the recalibration trigger measures how far BA moves the focal from this start
-    second_stats["self_calibration"].update(focal_px=alternative_px,
-                                            source="focal_search_second_basin")
+    pristine = copy.deepcopy(stats)
+
+    def stats_of_second(best_basin_px: float | None) -> dict:
+        # the recalibration trigger measures how far BA moves the focal from this start;
+        # with best_basin_px the run is abandoned when it heads there
+        # (_abandon_second_basin)
+        second = copy.deepcopy(pristine)
+        second["self_calibration"].update(focal_px=alternative_px,
+                                          source="focal_search_second_basin")
+        if best_basin_px is not None:
+            second["self_calibration"]["best_basin_px"] = best_basin_px
+        return second
+
+    second_stats = stats_of_second(camera.fx)
     logger.info("focal search: a second basin at %.1f px; stages 2-7 run from both",
                 alternative_px)
     starts = {"start_px": [camera.fx, alternative_px]}
@@ -552,6 +571,10 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                     second.timings_s = run.timings
     finally:
         background.cancel()
+    if isinstance(first, SfmError) and isinstance(second, SecondBasinAbandoned):
+        # it headed for a basin whose run failed: it is the only answer left, so finish it
+        second = _attempt_at(ts, static, second_camera, given, opts, run,
+                             stats_of_second(None))
     if isinstance(first, SfmError):  # the second basin may still give a reconstruction
         logger.info("the run from the best basin failed (%s)", first)
         if isinstance(second, SfmError):
@@ -580,6 +603,21 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                 first.camera.fx, second.camera.fx, scores[0], scores[1],
                 ("best basin's run", "second basin's run")[kept])
     return rec
+
+
+def _abandon_second_basin(stats: dict, start_px: float, moved_px: float,
+                          opts: PipelineOptions) -> None:
+    """Raise SecondBasinAbandoned when this is the second basin's run and its BA moved the
+    focal from start_px to moved_px, nearer (in log focal) the best basin's start than its
+    own: its recalibration pass would walk into the best basin's valley, slowly (the camera
+    refit's BA: 20 of the 52 s of many_movers_1000000006's SfM), to repeat that run."""
+    best_px = stats.get("self_calibration", {}).get("best_basin_px")
+    if not opts.focal_second_basin_abandon or best_px is None:
+        return
+    if abs(np.log(moved_px / best_px)) < abs(np.log(moved_px / start_px)):
+        raise SecondBasinAbandoned(
+            f"the second focal basin's run moved the focal from {start_px:.1f} to "
+            f"{moved_px:.1f} px, nearer the best basin's {best_px:.1f} px: abandoned")
 
 
 def _attempt_at(ts: TrackSet, static: np.ndarray, camera: Camera, given: Camera | None,
@@ -724,6 +762,7 @@ def _reconstruct_at(ts: TrackSet, static: np.ndarray, camera: Camera, focal_sour
         if calibration_pass + 1 >= passes or "bundle_adjustment" in run.skip or (
                 abs(camera.fx / f_start - 1.0) <= opts.recalibration_threshold):
             break
+        _abandon_second_basin(stats, f_start, camera.fx, opts)
         logger.info("focal moved from %.1f to %.1f px in BA: another pass", f_start, camera.fx)
         if opts.camera_refit:
             with run.stage("bundle_adjustment"):

@@ -389,48 +389,56 @@ def test_the_two_basin_runs_side_by_side_give_the_serial_result(monkeypatch):
         serial.timings_s)
 
 
-def _slow_second_basin(monkeypatch, second_px: float) -> dict:
-    """The second basin's run (from second_px) made to start late: by the returned dict's
-    'delay_s' seconds."""
+def _late_second_basin(monkeypatch, second_px: float, go) -> None:
+    """The second basin's run (from second_px) made to start once go() is true, or after
+    20 s (so that a parent which never reports its wait fails the test, not hangs it)."""
     import time
 
     import sfm.pipeline as pipeline
 
-    attempt, delay = pipeline._attempt_at, {"delay_s": 0.0}
+    attempt = pipeline._attempt_at
 
-    def slow(ts, static, camera, *rest):
-        if camera.fx == second_px:
-            time.sleep(delay["delay_s"])
+    def late(ts, static, camera, *rest):
+        give_up = time.perf_counter() + 20.0
+        while camera.fx == second_px and not go() and time.perf_counter() < give_up:
+            time.sleep(0.05)
         return attempt(ts, static, camera, *rest)
 
-    monkeypatch.setattr(pipeline, "_attempt_at", slow)
-    return delay
+    monkeypatch.setattr(pipeline, "_attempt_at", late)
 
 
 @pytest.mark.skipif(not can_fork(), reason="the second basin runs beside only when forked")
-def test_the_wait_for_the_second_basin_reports_progress_and_can_be_cancelled(monkeypatch):
+def test_the_wait_for_the_second_basin_reports_progress_and_can_be_cancelled(monkeypatch,
+                                                                              tmp_path):
     import time
 
     from sfm.pipeline import SECOND_BASIN_WAIT
 
     clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
     _search_with_two_basins(monkeypatch, 0.75 * clip.K[0, 0], clip.K[0, 0])
-    delay = _slow_second_basin(monkeypatch, clip.K[0, 0])
-    delay["delay_s"] = 3.0
+    # the second basin's run (a forked child) starts when the parent has waited a while:
+    # the parent's progress callback leaves a file the child can see
+    waited = tmp_path / "waited"
+    _late_second_basin(monkeypatch, clip.K[0, 0], waited.exists)
     seen = []
-    rec = _run(clip, options=PipelineOptions(workers=2),
-               progress=lambda stage, fraction: seen.append(stage))
+
+    def progress(stage: str, fraction: float) -> bool:
+        seen.append(stage)
+        if seen.count(SECOND_BASIN_WAIT) >= 3:
+            waited.touch()
+        return True
+
+    rec = _run(clip, options=PipelineOptions(workers=2), progress=progress)
     assert rec.status == "ok" and rec.stats["focal_hypotheses"]["status"] == ["ok", "ok"]
-    assert SECOND_BASIN_WAIT in seen
-    # the labels between the stages' own: the wait comes after the first run's stages
+    # the wait comes after the first run's stages
     assert seen.index(SECOND_BASIN_WAIT) > seen.index("final_triangulation")
 
-    delay["delay_s"] = 60.0
+    waited.unlink()  # now the second basin's run never starts: the wait is cancelled
     start = time.perf_counter()
     with pytest.raises(SfmCancelled):
         _run(clip, options=PipelineOptions(workers=2),
              progress=lambda stage, fraction: stage != SECOND_BASIN_WAIT)
-    assert time.perf_counter() - start < 30  # not the 60 s the second run sleeps
+    assert time.perf_counter() - start < 60
 
 
 def test_no_second_run_without_a_second_basin_within_the_ratio(monkeypatch):
@@ -468,6 +476,44 @@ def test_a_failed_best_basin_run_leaves_the_second_basin_run(monkeypatch):
     with pytest.raises(SfmError, match="spoiled run 1"):
         _run(clip)
     assert len(calls) == 4
+
+
+def test_the_second_basin_run_is_abandoned_only_when_it_heads_for_the_best_basin():
+    from sfm.errors import SecondBasinAbandoned
+    from sfm.pipeline import _abandon_second_basin
+
+    second = {"self_calibration": {"best_basin_px": 200.0}}
+    with pytest.raises(SecondBasinAbandoned, match="722.0 to 368.0 px"):
+        _abandon_second_basin(second, 722.0, 368.0, PipelineOptions())  # nearer 200 than 722
+    _abandon_second_basin(second, 722.0, 400.0, PipelineOptions())  # nearer its own start
+    _abandon_second_basin(second, 722.0, 368.0,
+                          PipelineOptions(focal_second_basin_abandon=False))
+    _abandon_second_basin({"self_calibration": {}}, 722.0, 210.0, PipelineOptions())  # best
+
+
+def test_an_abandoned_second_basin_run_is_finished_when_the_best_basin_run_failed(monkeypatch):
+    import sfm.pipeline as pipeline
+    from sfm import SfmError
+    from sfm.errors import SecondBasinAbandoned
+
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    _search_with_two_basins(monkeypatch, 0.8 * clip.K[0, 0], clip.K[0, 0])
+    real = pipeline._reconstruct_at
+    told = []
+
+    def spoiled(ts, static, camera, source, given, opts, run, stats):
+        told.append(stats["self_calibration"].get("best_basin_px"))
+        if camera.fx != clip.K[0, 0]:
+            raise SfmError("spoiled best basin")
+        if told[-1] is not None:  # told where the best basin is: it heads there
+            raise SecondBasinAbandoned("abandoned")
+        return real(ts, static, camera, source, given, opts, run, stats)
+
+    monkeypatch.setattr(pipeline, "_reconstruct_at", spoiled)
+    rec = _run(clip)
+    assert told == [None, 0.8 * clip.K[0, 0], None]  # best, second (abandoned), second again
+    assert rec.status == "ok" and rec.stats["focal_hypotheses"]["kept"] == 1
+    assert rec.stats["focal_hypotheses"]["first_failed"] == "spoiled best basin"
 
 
 def test_isolated_frames_are_the_few_cameras_far_from_all_others():
