@@ -15,7 +15,8 @@
 
 When the focal search's scores have a second basin nearly as good as the best, stages 2-7
 run from both focals and the run fitting every static observation better is kept
-(sfm.focal_hypotheses).
+(sfm.focal_hypotheses); the second basin's run stops early when its BA heads for the best
+basin's focal.
 
 A run that ends rotation-only, registers under 80 % of the frames or finds no verified
 pair runs once more with relaxed view-graph thresholds, kept when it gives a camera path
