@@ -377,6 +377,7 @@ def _retry(rec: Reconstruction | None, error: SfmError | None, first_seconds: fl
     start = time.perf_counter()
     shown = None if progress is None else (
         lambda stage, fraction: progress(f"{stage} (retry)", fraction))
+    retry_error = None
     try:
         again = _reconstruct_any(tracks, visible, image_size, static_weight, intrinsics,
                                  relaxed_options(opts), shown)
@@ -384,8 +385,6 @@ def _retry(rec: Reconstruction | None, error: SfmError | None, first_seconds: fl
         raise
     except SfmError as err:
         again, retry_error = None, str(err)
-    else:
-        retry_error = None
     seconds = time.perf_counter() - start
     kept = again is not None and retry_is_better(again, opts.retry)
     info = {"first": first, "seconds": seconds, "kept": kept,
