@@ -61,13 +61,12 @@ logger = logging.getLogger(__name__)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 PRECONDITIONERS = ("auto", "schur", "block_jacobi")
-#: the Schur build from observation blocks holds H_pp^-1 H_pc dense ([3P, nc]: at most
-#: this many entries, 32 MB) and forms its point term as one dense product (3P nc^2
-#: multiply-adds: at most this many, ~25 ms here); beyond them, where tracks span a small
-#: part of the clip, the banded sparse build does less work (one core, a 48-frame clip's
-#: main BA, 592 points: 50 ms against 90 ms a build)
+#: the Schur build from observation blocks holds H_pc and H_pp^-1 H_pc dense ([3P, nc]:
+#: at most this many entries, 32 MB each); beyond that the sparse build, whose products
+#: hold only the non-zeros. Within the limit the dense build is the faster one at every
+#: clip length (one core: 1,300 points x 48 frames 51 against 96 ms a build, 700 x 300
+#: frames 189 against 328 ms; `sfm.schur._subtract_point_term` takes frame windows)
 DENSE_SCHUR_MAX_ENTRIES = 4_000_000
-DENSE_SCHUR_MAX_FLOPS = 250_000_000
 
 
 @dataclass
@@ -343,7 +342,6 @@ class BAProblem:
             fc = self.frame_col[self.obs.frame]
             key = self.track_col[self.obs.track][fc >= 0] * max(F, 1) + fc[fc >= 0]
             self._dense_ok = bool(3 * P * nc <= DENSE_SCHUR_MAX_ENTRIES
-                                  and 3 * P * nc * nc <= DENSE_SCHUR_MAX_FLOPS
                                   and np.unique(key).size == key.size)
         return self._dense_ok
 

@@ -21,8 +21,8 @@ every round.
 
 S is accumulated as sum_j A_j^T A_j, A_j = Q_j H_pc_j, in dense chunks of points sorted by
 their first camera column (video tracks see a window of frames: each chunk spans few
-columns), with BLAS. For small problems (`reduced_camera_system`) the same matrices come
-from the Jacobian's per-observation blocks with H_pc held dense, which avoids the sparse
+columns), with BLAS. Where H_pc fits in memory dense (`reduced_camera_system`) the same
+matrices come from the Jacobian's per-observation blocks, which avoids the sparse
 products' overhead.
 """
 
@@ -227,7 +227,8 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
 
     The generic build multiplies assembled sparse matrices; here every product is over one
     observation's 2 rows, H_pc is held dense ([P, 3, nc]: 4 MB at 600 points x 48 frames)
-    and the point term of S is one dense product, which is what BLAS is fast at.
+    and the point term of S is a few dense products over frame windows
+    (`_subtract_point_term`), which is what BLAS is fast at.
     """
     M, _, c = b.cam.shape
     k = b.intr.shape[2]
@@ -255,9 +256,77 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
         S[c * F:, blocks.reshape(-1)] = gram[1:, :c, c:].reshape(F * c, k).T
         S[c * F:, c * F:] = gram[:, c:, c:].sum(axis=0)
     S.reshape(-1)[::nc + 1] += b.prior_diag
-    W2 = W.reshape(3 * P, nc)
-    S -= W2.T @ W2
+    _subtract_point_term(S, W, b, c)
     return Q, Hpp_inv @ B, S
+
+
+#: points per dense product of `_subtract_point_term`: their frame window is the
+#: product's width, so small groups cost few multiply-adds, and 32 costs little overhead
+POINT_GROUP = 32
+#: below this many multiply-adds (3 P nc^2, ~25 ms on one core) the point term is one
+#: product over all columns without looking for windows
+FULL_PRODUCT_MAX_FLOPS = 250_000_000
+
+
+def _subtract_point_term(S: np.ndarray, W: np.ndarray, b: ObservationBlocks, c: int) -> None:
+    """S -= W^T W in place, W [P, 3, nc]: point j's rows are zero outside the columns of
+    the frames that see it and the intrinsics (the last nc - c F).
+
+    A video track sees a window of frames, so on a long clip the product is taken over
+    groups of points sorted by first frame, each over its frames' columns only; where the
+    windows are most of the clip (48 frames) one product over all columns is faster, as
+    BLAS does one large product better than many small ones.
+    """
+    P, _, nc = W.shape
+    full_flops = 3 * P * nc * nc
+    windows = None if full_flops <= FULL_PRODUCT_MAX_FLOPS else _point_windows(b, c)
+    tail = c * b.num_frames  # the intrinsics' columns, shared by every point
+    if windows is not None:
+        groups, c0, c1 = windows
+        width = np.maximum(c1 - c0, 0) + (nc - tail)
+        if 2 * 3 * float(np.sum([g.size for g in groups] * width ** 2)) > full_flops:
+            windows = None  # saves under half the work: not worth the small products
+    if windows is None:
+        W2 = W.reshape(3 * P, nc)
+        S -= W2.T @ W2
+        return
+    shared = nc > tail
+    for group, lo, hi in zip(*windows, strict=True):
+        if shared:
+            T = W[group, :, tail:].reshape(-1, nc - tail)
+            S[tail:, tail:] -= T.T @ T
+        if hi <= lo:  # seen by the held frame only
+            continue
+        A = W[group, :, lo:hi].reshape(-1, hi - lo)
+        S[lo:hi, lo:hi] -= A.T @ A
+        if shared:
+            X = A.T @ T
+            S[lo:hi, tail:] -= X
+            S[tail:, lo:hi] -= X.T
+
+
+def _point_windows(b: ObservationBlocks, c: int
+                   ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Groups of POINT_GROUP points sorted by first free frame, and each group's camera
+    columns [c0, c1) (c0 >= c1: the group is seen by the held frame only)."""
+    P, F = b.num_points, b.num_frames
+    first = np.full(P, F, np.int64)
+    last = np.full(P, -1, np.int64)
+    free = b.frame >= 0
+    point, frame = b.point[free], b.frame[free]
+    # first and last frame of each point: ends of its run after sorting by (point, frame)
+    # (np.minimum.at is several times slower)
+    order = np.lexsort((frame, point))
+    point, frame = point[order], frame[order]
+    if point.size:
+        change = point[1:] != point[:-1]
+        first[point[np.r_[True, change]]] = frame[np.r_[True, change]]
+        last[point[np.r_[change, True]]] = frame[np.r_[change, True]]
+    by_first = np.argsort(first, kind="stable")
+    groups = [by_first[g:g + POINT_GROUP] for g in range(0, P, POINT_GROUP)]
+    c0 = np.array([c * first[g[0]] for g in groups], np.int64)
+    c1 = np.array([c * (last[g].max() + 1) for g in groups], np.int64)
+    return groups, c0, c1
 
 
 def _row_products(a: np.ndarray, b: np.ndarray) -> np.ndarray:

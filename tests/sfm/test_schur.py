@@ -124,6 +124,39 @@ def test_chunked_gram_matches_dense():
         assert np.allclose(_gram_chunked(csr_matrix(A), budget), A.T @ A)
 
 
+@pytest.mark.parametrize("k", [0, 2])
+def test_point_term_over_frame_windows_matches_the_full_product(k, monkeypatch):
+    import sfm.schur as schur_module
+    from sfm.schur import ObservationBlocks, _subtract_point_term
+
+    rng = np.random.default_rng(7)
+    F, P, c = 12, 40, 6
+    frame, point = [], []
+    for j in range(P):  # each point seen by a window of frames, some by the held one only
+        start = int(rng.integers(-1, F))
+        span = np.arange(start, min(start + int(rng.integers(1, 5)), F))
+        frame += (span if j % 9 else np.array([-1])).tolist()
+        point += [j] * (span.size if j % 9 else 1)
+    frame, point = np.array(frame), np.array(point)
+    nc = c * F + k
+    W = np.zeros((P, 3, nc))  # what Q H_pc is: zero outside the point's frames
+    for f, j in zip(frame, point, strict=True):
+        if f >= 0:
+            W[j, :, c * f:c * f + c] = rng.normal(size=(3, c))
+    W[:, :, c * F:] = rng.normal(size=(P, 3, k))
+    blocks = ObservationBlocks(cam=np.zeros((frame.size, 2, c)), frame=frame,
+                               intr=np.zeros((frame.size, 2, k)), pt=np.zeros((frame.size, 2, 3)),
+                               point=point, num_frames=F, num_points=P,
+                               prior_diag=np.zeros(nc))
+    full = W.reshape(3 * P, nc)
+    monkeypatch.setattr(schur_module, "FULL_PRODUCT_MAX_FLOPS", 0)  # always by windows
+    for group in (1, 5, 32):
+        monkeypatch.setattr(schur_module, "POINT_GROUP", group)
+        S = np.eye(nc)
+        _subtract_point_term(S, W, blocks, c)
+        assert np.allclose(S, np.eye(nc) - full.T @ full, atol=1e-12)
+
+
 def test_schur_and_block_jacobi_reach_the_same_cost():
     clip = make_synthetic_clip(1, num_frames=10, num_tracks=80, dynamic_fraction=0.0)
     cfw = invert_poses(clip.world_from_cam)
@@ -217,7 +250,7 @@ def test_schur_takes_the_sparse_build_beyond_the_dense_limits(monkeypatch):
     import sfm.bundle_adjustment as ba_module
 
     prob, x, t = _problem()
-    monkeypatch.setattr(ba_module, "DENSE_SCHUR_MAX_FLOPS", 3 * prob.tracks.size)
+    monkeypatch.setattr(ba_module, "DENSE_SCHUR_MAX_ENTRIES", 3 * prob.tracks.size)
     J = prob.jacobian(x, t)
     pre = prob.schur(J, 1e-10)
     assert not prob._dense_schur() and not isinstance(pre.G, np.ndarray)
