@@ -235,16 +235,18 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     F, P = b.num_frames, b.num_points
     nc = c * F + k
     free = b.frame >= 0
-    Hpp = segment_sum(_row_products(b.pt, b.pt), b.point, P)  # [P, 3, 3]
+    # pt^T [pt | cam | intr] of every observation [M, 3, 3 + c + k], in one pass
+    products = _row_products(b.pt, np.concatenate([b.pt, b.cam, b.intr], axis=2))
+    Hpp = segment_sum(products[:, :, :3], b.point, P)  # [P, 3, 3]
     Q, Hpp_inv = block_inverse_sqrt(Hpp, point_floor)
     # H_pc dense, with c spare columns at the end that take the held frame's products
     # (scattering every observation is cheaper than selecting the free ones first)
     B = np.zeros((P, 3, nc + c))
     cols = np.where(free, c * b.frame, nc)[:, None] + np.arange(c)  # [M, c]
     B[b.point[:, None, None], np.arange(3)[None, :, None], cols[:, None, :]] = (
-        _row_products(b.pt, b.cam))
+        products[:, :, 3:3 + c])
     if k:
-        B[:, :, c * F:nc] = segment_sum(_row_products(b.pt, b.intr), b.point, P)
+        B[:, :, c * F:nc] = segment_sum(products[:, :, 3 + c:], b.point, P)
     B = B[:, :, :nc]
     W = Q @ B  # [P, 3, nc]; S's point term is W^T W
     S = np.zeros((nc, nc))
