@@ -64,8 +64,8 @@ PRECONDITIONERS = ("auto", "schur", "block_jacobi")
 #: the Schur build from observation blocks holds H_pc and H_pp^-1 H_pc dense ([3P, nc]:
 #: at most this many entries, 32 MB each); beyond that the sparse build, whose products
 #: hold only the non-zeros. Within the limit the dense build is the faster one at every
-#: clip length (one core: 1,300 points x 48 frames 51 against 96 ms a build, 700 x 300
-#: frames 189 against 328 ms; `sfm.schur._subtract_point_term` takes frame windows)
+#: clip length (one idle core: 1,300 points x 48 frames 40 against 51 ms a build, 700 x
+#: 300 frames 125 against 196 ms; `sfm.schur._subtract_point_term` takes frame windows)
 DENSE_SCHUR_MAX_ENTRIES = 4_000_000
 
 

@@ -227,8 +227,8 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
 
     The generic build multiplies assembled sparse matrices; here every product is over one
     observation's 2 rows, H_pc is held dense ([P, 3, nc]: 4 MB at 600 points x 48 frames)
-    and the point term of S is a few dense products over frame windows
-    (`_subtract_point_term`), which is what BLAS is fast at.
+    and the point term of S is one dense product (a few over frame windows on long clips,
+    `_subtract_point_term`), which is what BLAS is fast at.
     """
     M, _, c = b.cam.shape
     k = b.intr.shape[2]
