@@ -312,23 +312,29 @@ def _point_windows(b: ObservationBlocks, c: int
     """Groups of POINT_GROUP points sorted by first free frame, and each group's camera
     columns [c0, c1) (c0 >= c1: the group is seen by the held frame only)."""
     P, F = b.num_points, b.num_frames
-    first = np.full(P, F, np.int64)
-    last = np.full(P, -1, np.int64)
     free = b.frame >= 0
     point, frame = b.point[free], b.frame[free]
-    # first and last frame of each point: ends of its run after sorting by (point, frame)
-    # (np.minimum.at is several times slower)
     order = np.lexsort((frame, point))
-    point, frame = point[order], frame[order]
-    if point.size:
-        change = point[1:] != point[:-1]
-        first[point[np.r_[True, change]]] = frame[np.r_[True, change]]
-        last[point[np.r_[change, True]]] = frame[np.r_[change, True]]
+    first, last = _run_ends(point[order], frame[order], P, F)
     by_first = np.argsort(first, kind="stable")
     groups = [by_first[g:g + POINT_GROUP] for g in range(0, P, POINT_GROUP)]
     c0 = np.array([c * first[g[0]] for g in groups], np.int64)
     c1 = np.array([c * (last[g].max() + 1) for g in groups], np.int64)
     return groups, c0, c1
+
+
+def _run_ends(key: np.ndarray, value: np.ndarray, n: int, empty: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """First and last value [n] of each key's run in key [M] sorted, value [M] ascending
+    within a key; (empty, -1) for a key in [0, n) with no entry. (np.minimum.at, the
+    obvious way, was half of BA's time on DAVIS paragliding-launch.)"""
+    lo = np.full(n, empty, np.int64)
+    hi = np.full(n, -1, np.int64)
+    if key.size:
+        change = key[1:] != key[:-1]
+        first, last = np.r_[True, change], np.r_[change, True]
+        lo[key[first]], hi[key[last]] = value[first], value[last]
+    return lo, hi
 
 
 def _row_products(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -399,16 +405,8 @@ def _gram_chunked(A: csr_matrix, chunk_entries: int, out: np.ndarray | None = No
     body[tail] = False
     row_of = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
     keep = body[A.indices]
-    lo = np.full(A.shape[0], n, np.int64)
-    hi = np.full(A.shape[0], -1, np.int64)
-    # first and last body column of each row: the indices are sorted within a row, so
-    # these are the ends of each row's run (np.minimum.at was half of BA's time on
-    # DAVIS paragliding-launch)
-    r, c = row_of[keep], A.indices[keep]
-    if r.size:
-        change = r[1:] != r[:-1]
-        first, last = np.r_[True, change], np.r_[change, True]
-        lo[r[first]], hi[r[last]] = c[first], c[last]
+    # first and last body column of each row (the indices are sorted within a row)
+    lo, hi = _run_ends(row_of[keep], A.indices[keep], A.shape[0], n)
     rows = np.flatnonzero(np.diff(A.indptr) > 0)
     order = rows[np.argsort(lo[rows], kind="stable")]
     A, lo, hi = A[order].tocsr(), lo[order], hi[order]
