@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CorrectionOptions", "correction_field", "correct_depth",
+__all__ = ["CorrectionOptions", "correction_field", "slice_grids", "correct_depth",
            "correct_depth_with_confidence", "sample_nearest"]
 
 
@@ -100,24 +100,63 @@ def correction_field(depth: np.ndarray, xy: np.ndarray, log_ratio: np.ndarray,
         # Gaussian of one bin along log depth (bins are depth_sigma apart)
         padded = np.pad(grid, ((1, 1), (0, 0), (0, 0)))
         grid[:] = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
-    # slice: linear in the image (remap at x / cell, y / cell), linear between two bins
-    pix = np.clip((logd - lo) / depth_sigma, 0, num_bins - 1)
+    num_s, den_s = slice_grids(num, den, (logd[valid] - lo) / depth_sigma, valid, cell)
+    prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
+    confidence = np.zeros((h, w))
+    out[valid] = num_s / (den_s + prior)
+    confidence[valid] = den_s / (den_s + prior)
+    return out, confidence
+
+
+def slice_grids(num: np.ndarray, den: np.ndarray, bin_pos: np.ndarray, pixels: np.ndarray,
+                cell: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bilateral grids num, den [B, hc, wc] float32 sliced at pixels [h, w] bool:
+    bilinear in the image (cv2.remap at x / cell, y / cell), linear between the two bins
+    around bin_pos [M] (a pixel's fractional bin, clipped to [0, B - 1]); [M] float32 each,
+    the pixels in row-major order.
+
+    Each pixel reads its own two bins only, remapped at its own position: the same samples
+    and sums as remapping every bin over the whole image (tests/runtime/
+    test_depth_correction.py), without the B x h x w work (15 -> 6 ms a frame at 320x240)."""
+    num_bins = num.shape[0]
+    pix = np.clip(bin_pos, 0, num_bins - 1)
     p0 = np.minimum(np.floor(pix).astype(np.int64), num_bins - 2)
     pf = (pix - p0).astype(np.float32)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    map_x, map_y = xs / cell, ys / cell
-    num_s = np.zeros((h, w), np.float32)
-    den_s = np.zeros((h, w), np.float32)
-    for b in np.unique(np.concatenate([p0[valid], p0[valid] + 1])):
-        weight = np.where(p0 == b, 1 - pf, 0) + np.where(p0 + 1 == b, pf, 0)
-        num_s += weight * cv2.remap(num[b], map_x, map_y, cv2.INTER_LINEAR)
-        den_s += weight * cv2.remap(den[b], map_x, map_y, cv2.INTER_LINEAR)
-    prior = prior_points * peak * 0.5  # 0.5: the bin kernel's peak
-    out[:] = num_s / (den_s + prior)
-    confidence = np.asarray(den_s / (den_s + prior), np.float64)
-    out[~valid] = 0.0
-    confidence[~valid] = 0.0
-    return out, confidence
+    ys, xs = np.nonzero(pixels)
+    map_x = xs.astype(np.float32) / cell
+    map_y = ys.astype(np.float32) / cell
+    num_s = np.zeros(len(xs), np.float32)
+    den_s = np.zeros(len(xs), np.float32)
+    # int16: numpy's stable sort of 16-bit integers is a radix sort (B is the log-depth
+    # range over depth_sigma, far below 32,767)
+    order = np.argsort(p0.astype(np.int16), kind="stable")
+    starts = np.searchsorted(p0[order], np.arange(num_bins + 1))
+    for b in np.flatnonzero(starts[1:] > starts[:-1]):
+        at = order[starts[b]:starts[b + 1]]
+        mx, my = _as_map(map_x[at]), _as_map(map_y[at])
+        w0, w1 = 1 - pf[at], pf[at]
+        num_s[at] = (w0 * _remapped(num[b], mx, my, len(at))
+                     + w1 * _remapped(num[b + 1], mx, my, len(at)))
+        den_s[at] = (w0 * _remapped(den[b], mx, my, len(at))
+                     + w1 * _remapped(den[b + 1], mx, my, len(at)))
+    return num_s, den_s
+
+
+_MAP_COLS = 1024  # cv2.remap takes maps of under 32,767 columns and rows
+
+
+def _as_map(values: np.ndarray) -> np.ndarray:
+    """values [M] float32 as a remap map [ceil(M / _MAP_COLS), _MAP_COLS] (zero padded)."""
+    rows = -(-len(values) // _MAP_COLS)
+    out = np.zeros(rows * _MAP_COLS, np.float32)
+    out[:len(values)] = values
+    return out.reshape(rows, _MAP_COLS)
+
+
+def _remapped(grid: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, count: int) -> np.ndarray:
+    """grid [hc, wc] float32 sampled bilinearly (cv2.remap) at the first count entries of
+    the maps of `_as_map`: [count]."""
+    return cv2.remap(grid, map_x, map_y, cv2.INTER_LINEAR).reshape(-1)[:count]
 
 
 def correct_depth(depth: np.ndarray, xy: np.ndarray, z: np.ndarray,

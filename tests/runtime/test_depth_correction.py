@@ -1,6 +1,7 @@
 """Sparse-to-dense depth correction: a shape error between the points is removed, edges
 and pixels without evidence are left alone, bad samples are ignored."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -9,6 +10,7 @@ from runtime.depth_correction import (
     correct_depth,
     correct_depth_with_confidence,
     correction_field,
+    slice_grids,
 )
 
 
@@ -79,3 +81,38 @@ def test_the_field_is_the_weighted_mean_where_evidence_is_dense():
     _, dense = correct_depth_with_confidence(depth, xy, np.full(len(xy), 1.1))
     _, lone = correct_depth_with_confidence(depth, xy[:1], np.full(1, 1.1))
     assert dense[24, 24] > 0.95 > lone[1, 1] > lone[40, 40]
+
+
+def _whole_image_slice(num: np.ndarray, den: np.ndarray, bin_pos: np.ndarray,
+                       pixels: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
+    """The reference slicing: every bin remapped over the whole image, weighted and summed
+    (bin_pos [h, w]); the sums at pixels [h, w], row-major."""
+    h, w = bin_pos.shape
+    pix = np.clip(bin_pos, 0, len(num) - 1)
+    p0 = np.minimum(np.floor(pix).astype(np.int64), len(num) - 2)
+    pf = (pix - p0).astype(np.float32)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    num_s = np.zeros((h, w), np.float32)
+    den_s = np.zeros((h, w), np.float32)
+    for b in np.unique(np.concatenate([p0[pixels], p0[pixels] + 1])):
+        weight = np.where(p0 == b, 1 - pf, 0) + np.where(p0 + 1 == b, pf, 0)
+        num_s += weight * cv2.remap(num[b], xs / cell, ys / cell, cv2.INTER_LINEAR)
+        den_s += weight * cv2.remap(den[b], xs / cell, ys / cell, cv2.INTER_LINEAR)
+    return num_s[pixels], den_s[pixels]
+
+
+@pytest.mark.parametrize("h, w, cell, bins", [(60, 80, 3, 7), (190, 200, 7, 12)])
+def test_slicing_each_pixel_at_its_own_bins_matches_slicing_whole_images(h, w, cell, bins):
+    # (190, 200): 38,000 pixels, more than one row of remap's map (under 32,767 columns)
+    rng = np.random.default_rng(h)
+    hc, wc = h // cell + 2, w // cell + 2
+    num = rng.normal(size=(bins, hc, wc)).astype(np.float32)
+    den = rng.uniform(0, 3, size=(bins, hc, wc)).astype(np.float32)
+    bin_pos = rng.uniform(-0.5, bins - 0.5, size=(h, w))  # below 0 and above B - 1: clipped
+    bin_pos[5, :7] = 3.0  # exactly on a bin
+    pixels = rng.uniform(size=(h, w)) > 0.1
+    num_s, den_s = slice_grids(num, den, bin_pos[pixels], pixels, cell)
+    ref_num, ref_den = _whole_image_slice(num, den, bin_pos, pixels, cell)
+    assert num_s.dtype == den_s.dtype == np.float32
+    np.testing.assert_array_equal(num_s, ref_num)
+    np.testing.assert_array_equal(den_s, ref_den)
