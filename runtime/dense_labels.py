@@ -40,8 +40,13 @@ def dynamic_mask(points_xy: np.ndarray, is_dynamic: np.ndarray, image_size: tupl
     points_xy, is_dynamic = points_xy[ok], is_dynamic[ok]
     if not is_dynamic.any():
         return np.zeros((h, w), bool)
-    ys, xs = np.mgrid[0:h, 0:w]
-    pixels = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    # only pixels within radius_px of a dynamic track (in the image, a lower bound of the
+    # distance with depth) can take a dynamic label: the others are not queried. Boxes of
+    # radius_px + 1 around the dynamic tracks hold them all (21 -> 3 ms a frame at 320x240
+    # with few movers; each query is the same, so is every label)
+    candidate = _near_boxes(points_xy[is_dynamic], (w, h), radius_px + 1.0)
+    ys, xs = np.nonzero(candidate)
+    pixels = np.column_stack([xs, ys]).astype(np.float64)
     if depth is None:
         dist, nearest = cKDTree(points_xy).query(pixels, distance_upper_bound=radius_px)
     else:
@@ -53,10 +58,28 @@ def dynamic_mask(points_xy: np.ndarray, is_dynamic: np.ndarray, image_size: tupl
         fill = np.nanmedian(log_d) if np.isfinite(log_d).any() else 0.0
         # Unknown depth: put it at the median (small error) rather than dropping it.
         track_z = k * np.where(np.isfinite(track_log), track_log, fill)
-        pixel_z = k * np.where(np.isfinite(log_d), log_d, fill).ravel()
+        pixel_log = log_d[ys, xs]
+        pixel_z = k * np.where(np.isfinite(pixel_log), pixel_log, fill)
         dist, nearest = cKDTree(np.column_stack([points_xy, track_z])).query(
             np.column_stack([pixels, pixel_z]), distance_upper_bound=radius_px)
     found = np.isfinite(dist)
-    label = np.zeros(pixels.shape[0], bool)
-    label[found] = is_dynamic[nearest[found]]
-    return label.reshape(h, w)
+    label = np.zeros((h, w), bool)
+    label[ys[found], xs[found]] = is_dynamic[nearest[found]]
+    return label
+
+
+def _near_boxes(points_xy: np.ndarray, image_size: tuple[int, int], half: float) -> np.ndarray:
+    """[H, W] bool: the pixels within half (per axis) of one of points_xy [M, 2] (finite)."""
+    w, h = image_size
+    reach = int(np.ceil(half))
+    x = np.floor(points_xy[:, 0]).astype(np.int64)
+    y = np.floor(points_xy[:, 1]).astype(np.int64)
+    x0, x1 = np.clip(x - reach, 0, w), np.clip(x + reach + 2, 0, w)
+    y0, y1 = np.clip(y - reach, 0, h), np.clip(y + reach + 2, 0, h)
+    # a box per point as four corners of a 2-D difference array, summed along both axes
+    diff = np.zeros((h + 1, w + 1), np.int32)
+    np.add.at(diff, (y0, x0), 1)
+    np.add.at(diff, (y0, x1), -1)
+    np.add.at(diff, (y1, x0), -1)
+    np.add.at(diff, (y1, x1), 1)
+    return np.cumsum(np.cumsum(diff, axis=0), axis=1)[:h, :w] > 0

@@ -147,25 +147,34 @@ def _open3d():
     runs that never fuse (library use with fuse=False, bad input, static cameras) should
     not pay.
 
-    Half of that is `open3d.ml` (Open3D-ML's dataset classes, which pull in scikit-learn),
-    which `open3d/__init__.py` imports unconditionally and fusion never uses: a placeholder
-    stands in for it during the import and is removed after, so that an application
-    embedding the runtime can still `import open3d.ml` itself (it then loads for real)."""
-    if "open3d" not in sys.modules and "open3d.ml" not in sys.modules:
-        placeholder = types.ModuleType("open3d.ml")
-        sys.modules["open3d.ml"] = placeholder
+    Most of that is two subpackages that `open3d/__init__.py` imports unconditionally and
+    fusion never uses: `open3d.ml` (Open3D-ML's dataset classes, which pull in
+    scikit-learn) and `open3d.visualization` (its plotly/dash viewers; 0.75 s of a 1.3 s
+    import). Placeholders stand in for them during the import and are removed after, so
+    that an application embedding the runtime can still import either itself (it then
+    loads for real)."""
+    if "open3d" not in sys.modules:
+        placeholders = {name: types.ModuleType(name) for name in _OPEN3D_UNUSED
+                        if name not in sys.modules}
+        sys.modules.update(placeholders)
         try:
             import open3d
         finally:
-            if sys.modules.get("open3d.ml") is placeholder:
-                del sys.modules["open3d.ml"]
             parent = sys.modules.get("open3d")
-            if parent is not None and getattr(parent, "ml", None) is placeholder:
-                delattr(parent, "ml")
+            for name, placeholder in placeholders.items():
+                if sys.modules.get(name) is placeholder:
+                    del sys.modules[name]
+                attr = name.rpartition(".")[2]
+                if parent is not None and getattr(parent, attr, None) is placeholder:
+                    delattr(parent, attr)
     import open3d
     import open3d.core  # noqa: F401  (o3d.core below)
 
     return open3d
+
+
+#: open3d subpackages its __init__ imports that fusion does not need (see `_open3d`)
+_OPEN3D_UNUSED = ("open3d.ml", "open3d.visualization")
 
 
 def _new_grid(voxel: float) -> o3d.t.geometry.VoxelBlockGrid:

@@ -219,15 +219,20 @@ def test_the_voxel_tables_split_by_key_give_the_single_tables_cloud(clip, monkey
     assert len(split[0]) > 2000
 
 
-def test_open3d_imported_without_open3d_ml_which_still_loads_on_request():
+def test_open3d_imported_without_ml_and_visualization_which_still_load_on_request():
     # a fresh interpreter: this process may have imported open3d already
     code = ("import sys\n"
             "from runtime.fusion import _open3d\n"
             "o3d = _open3d()\n"
-            "assert 'open3d.ml' not in sys.modules and not hasattr(o3d, 'ml')\n"
+            "for sub in ('ml', 'visualization'):\n"
+            "    assert 'open3d.' + sub not in sys.modules and not hasattr(o3d, sub), sub\n"
+            "assert 'dash' not in sys.modules\n"
             "assert o3d.t.geometry.PointCloud is not None\n"
+            "assert len(o3d.geometry.PointCloud().voxel_down_sample(0.1).points) == 0\n"
             "import open3d.ml\n"
-            "assert hasattr(open3d.ml, 'datasets')\n")
+            "assert hasattr(open3d.ml, 'datasets')\n"
+            "import open3d.visualization\n"
+            "assert hasattr(open3d.visualization, 'draw_plotly')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parents[2], timeout=120)
     assert done.returncode == 0, done.stderr
