@@ -51,7 +51,13 @@ from scipy.sparse import csr_matrix
 
 from sfm.geometry import posed_frames, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
-from sfm.schur import ColumnSplit, ObservationBlocks, SchurPreconditioner, point_blocks
+from sfm.schur import (
+    ColumnSplit,
+    ObservationBlocks,
+    SchurPreconditioner,
+    pc_scatter_index,
+    point_blocks,
+)
 
 __all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
            "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
@@ -365,10 +371,14 @@ class BAProblem:
             frame, axis = divmod(self.anchor_col - self.off_t, 3)
             prior_diag[c * frame + 3 + axis] = J.data[pos] ** 2
         o = self.obs
-        return ObservationBlocks(cam=blocks[:, :, :c], frame=self.frame_col[o.frame],
+        frame, point = self.frame_col[o.frame], self.track_col[o.track]
+        if self._pc_index is None:  # the same observations at every step
+            self._pc_index = pc_scatter_index(frame, point, c, c * F + k)
+        return ObservationBlocks(cam=blocks[:, :, :c], frame=frame,
                                  intr=blocks[:, :, c + 3:], pt=blocks[:, :, c:c + 3],
-                                 point=self.track_col[o.track], num_frames=F,
-                                 num_points=self.tracks.size, prior_diag=prior_diag)
+                                 point=point, num_frames=F,
+                                 num_points=self.tracks.size, prior_diag=prior_diag,
+                                 pc_index=self._pc_index)
 
     def principal_point(self, x: np.ndarray) -> tuple[float, float]:
         """(cx, cy) at x, pixels."""
@@ -424,6 +434,7 @@ class BAProblem:
         self._indptr = np.r_[0, np.cumsum(per_row)].astype(index_dtype)
         self._free = free
         self._blocks: tuple[csr_matrix, np.ndarray] | None = None
+        self._pc_index: np.ndarray | None = None  # see observation_blocks
 
     # --- model ------------------------------------------------------------------------
     def _camera_points(self, x: np.ndarray, t0: np.ndarray):

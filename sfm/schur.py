@@ -38,7 +38,7 @@ from scipy.sparse.linalg import LinearOperator
 from sfm.geometry import segment_sum
 
 __all__ = ["SchurPreconditioner", "ColumnSplit", "ObservationBlocks", "point_blocks",
-           "block_inverse_sqrt", "reduced_camera_system"]
+           "block_inverse_sqrt", "reduced_camera_system", "pc_scatter_index"]
 
 
 def point_blocks(J_p: csr_matrix, num_points: int, J_pT: csr_matrix | None = None
@@ -218,6 +218,9 @@ class ObservationBlocks:
     num_frames: int
     num_points: int
     prior_diag: np.ndarray
+    #: `pc_scatter_index` of frame and point, when the caller keeps it between builds (BA's
+    #: observations stay the same over its steps); None: computed here
+    pc_index: np.ndarray | None = None
 
 
 def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
@@ -234,7 +237,6 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     k = b.intr.shape[2]
     F, P = b.num_frames, b.num_points
     nc = c * F + k
-    free = b.frame >= 0
     # pt^T [pt | cam | intr] of every observation [M, 3, 3 + c + k], in one pass
     products = _row_products(b.pt, np.concatenate([b.pt, b.cam, b.intr], axis=2))
     Hpp = segment_sum(products[:, :, :3], b.point, P)  # [P, 3, 3]
@@ -242,9 +244,8 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     # H_pc dense, with c spare columns at the end that take the held frame's products
     # (scattering every observation is cheaper than selecting the free ones first)
     B = np.zeros((P, 3, nc + c))
-    cols = np.where(free, c * b.frame, nc)[:, None] + np.arange(c)  # [M, c]
-    B[b.point[:, None, None], np.arange(3)[None, :, None], cols[:, None, :]] = (
-        products[:, :, 3:3 + c])
+    index = b.pc_index if b.pc_index is not None else pc_scatter_index(b.frame, b.point, c, nc)
+    B.reshape(-1)[index] = products[:, :, 3:3 + c].reshape(-1)
     if k:
         B[:, :, c * F:nc] = segment_sum(products[:, :, 3 + c:], b.point, P)
     B = B[:, :, :nc]
@@ -260,6 +261,15 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     S.reshape(-1)[::nc + 1] += b.prior_diag
     _subtract_point_term(S, W, b, c)
     return Q, Hpp_inv @ B, S
+
+
+def pc_scatter_index(frame: np.ndarray, point: np.ndarray, c: int, nc: int) -> np.ndarray:
+    """[M 3 c] flat indices into H_pc laid out [P, 3, nc + c] of the observations' point-
+    camera products [M, 3, c] (frame [M], -1 held: into the c spare columns at the end;
+    point [M]). One flat scatter is several times faster than indexing three axes."""
+    cols = np.where(frame >= 0, c * frame, nc)[:, None] + np.arange(c)  # [M, c]
+    rows = point[:, None] * 3 + np.arange(3)  # [M, 3]
+    return (rows[:, :, None] * (nc + c) + cols[:, None, :]).reshape(-1)
 
 
 #: points per dense product of `_subtract_point_term`: their frame window is the
