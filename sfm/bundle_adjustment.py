@@ -53,20 +53,22 @@ from sfm.geometry import posed_frames, so3_exp, so3_left_jacobian
 from sfm.scene import Camera, Observations
 from sfm.schur import (
     ColumnSplit,
+    DampedNormalEquations,
     ObservationBlocks,
     SchurPreconditioner,
     pc_scatter_index,
     point_blocks,
 )
 
-__all__ = ["LOSSES", "PRECONDITIONERS", "BundleAdjustmentOptions", "BundleAdjustmentResult",
-           "BAProblem", "bundle_adjust", "scale_anchor", "robust_cost", "loss_ratio",
-           "block_jacobi", "principal_point_std_px"]
+__all__ = ["LOSSES", "PRECONDITIONERS", "SCHUR_STEPS", "BundleAdjustmentOptions",
+           "BundleAdjustmentResult", "BAProblem", "bundle_adjust", "scale_anchor",
+           "robust_cost", "loss_ratio", "block_jacobi", "principal_point_std_px"]
 
 logger = logging.getLogger(__name__)
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 PRECONDITIONERS = ("auto", "schur", "block_jacobi")
+SCHUR_STEPS = ("lm", "trust_region")
 #: the Schur build from observation blocks holds H_pc and H_pp^-1 H_pc dense ([3P, nc]:
 #: at most this many entries, 32 MB each); beyond that the sparse build, whose products
 #: hold only the non-zeros. Within the limit the dense build is the faster one at every
@@ -136,6 +138,19 @@ class BundleAdjustmentOptions:
     #: SfM 27 % faster, but 13 reconstructions instead of 15; docs/benchmarks.md,
     #: thirteenth session)
     inner_point_iterations: int = 0
+    #: 'schur' preconditioner: how a step is taken. 'trust_region': least_squares one step at
+    #: a time in whitened variables (`_solve_schur`). 'lm': Levenberg-Marquardt with
+    #: Marquardt's diag(J^T J) damping, solved exactly by the Schur complement
+    #: (`sfm.schur.DampedNormalEquations`; the trust radius as Ceres updates it; where the
+    #: observation-block build does not apply, or with inner_point_iterations, the
+    #: 'trust_region' step is taken). 'lm' reaches lower costs in fewer steps where the
+    #: whitened trust region creeps (DAVIS blackswan's main BA: 1,536 in 25 steps against
+    #: 2,253 after 50), BA 29-54 % faster over the saved clips, but the pipeline then ends
+    #: elsewhere on several clips (KITTI ATE 0.15 -> 0.28 %, a static clip and DAVIS cup
+    #: fail): not the default (docs/benchmarks.md, twenty-eighth session)
+    schur_step: str = "trust_region"
+    #: 'lm': the first step's trust radius (1 / damping), as Ceres' initial radius
+    lm_initial_radius: float = 1e4
     #: drop observations above this reprojection error between solves
     max_reproj_error_px: float = 4.0
     #: solve-then-drop rounds (1 = a single solve, no dropping)
@@ -332,14 +347,14 @@ class BAProblem:
 
     def schur(self, J: csr_matrix, point_floor: float) -> SchurPreconditioner:
         """The Schur change of variables at a Jacobian of this problem."""
-        if self._dense_schur():
+        if self.dense_schur():
             return SchurPreconditioner.from_observation_blocks(
                 self.observation_blocks(J), self.camera_columns(), self.point_columns(),
                 point_floor=point_floor)
         return SchurPreconditioner(J, self.camera_columns(), self.point_columns(),
                                    point_floor=point_floor, blocks=self.column_blocks(J))
 
-    def _dense_schur(self) -> bool:
+    def dense_schur(self) -> bool:
         """Whether the Schur build from observation blocks applies: H_pc small enough to
         hold dense, and one observation per (track, frame)."""
         if self._dense_ok is None:
@@ -648,6 +663,8 @@ def bundle_adjust(
     if opts.preconditioner not in PRECONDITIONERS:
         raise ValueError(f"preconditioner must be one of {PRECONDITIONERS}, "
                          f"got {opts.preconditioner!r}")
+    if opts.schur_step not in SCHUR_STEPS:
+        raise ValueError(f"schur_step must be one of {SCHUR_STEPS}, got {opts.schur_step!r}")
     if opts.preconditioner == "schur" and opts.tr_solver != "lsmr":
         raise ValueError("preconditioner 'schur' needs tr_solver 'lsmr'")
     if opts.preconditioner == "auto":
@@ -726,6 +743,9 @@ def _solve(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
            ) -> tuple[np.ndarray, dict, int]:
     """least_squares on one problem from x_ref; returns x, {initial_cost, cost, message}, nfev."""
     if opts.preconditioner == "schur":
+        if (opts.schur_step == "lm" and opts.inner_point_iterations == 0
+                and prob.dense_schur()):
+            return _solve_lm(prob, x_ref, t_fixed, opts, callback)
         return _solve_schur(prob, x_ref, t_fixed, opts, callback)
     P = block_jacobi(prob.jacobian(x_ref, t_fixed), prob)
 
@@ -745,6 +765,85 @@ def _solve(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
                         gtol=opts.gradient_tolerance, verbose=opts.verbose)
     return x_ref + P @ res.x, {"initial_cost": initial_cost, "cost": float(res.cost),
                                "message": res.message}, int(res.nfev)
+
+
+def _solve_lm(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
+              opts: BundleAdjustmentOptions, callback: Callable[[], None] | None
+              ) -> tuple[np.ndarray, dict, int]:
+    """Levenberg-Marquardt with Marquardt's diagonal, each step solved exactly through the
+    points' Schur complement (`sfm.schur.DampedNormalEquations`); returns x,
+    {initial_cost, cost, message}, and the residual evaluations (one per trial step).
+
+    The trust radius (1 / damping) is updated as Ceres does: after a step taken with gain
+    ratio rho, radius / max(1/3, 1 - (2 rho - 1)^3); after a rejected one divided by v, v
+    doubling while they fail. Stopping rules as `_solve_schur`'s (stall, ftol, xtol, gtol).
+    """
+    x = x_ref
+    J = prob.jacobian(x, t_fixed)
+    r = prob.residuals(x, t_fixed)
+    cost = initial_cost = 0.5 * float(r @ r)
+    cam_cols, pt_cols = prob.camera_columns(), prob.point_columns()
+    radius, v = opts.lm_initial_radius, 2.0
+    nfev, message = 0, "no step taken"
+    history = [cost]  # cost after each trial (rejected ones repeat it)
+    while nfev < opts.max_iterations:
+        k = opts.stall_steps
+        if opts.stall_tolerance > 0 and k > 0 and len(history) > k and (
+                history[-k - 1] - history[-1] <= opts.stall_tolerance * history[-k - 1]):
+            message = f"stalled: cost down less than {opts.stall_tolerance:g} in {k} steps"
+            break
+        g = J.T @ r
+        if float(np.max(np.abs(g), initial=0.0)) <= opts.gradient_tolerance:
+            message = "`gtol` termination condition is satisfied."
+            break
+        equations = DampedNormalEquations(prob.observation_blocks(J), g[cam_cols], g[pt_cols],
+                                          opts.schur_point_floor)
+        taken = False
+        while nfev < opts.max_iterations and not taken:
+            nfev += 1
+            solved = equations.step(1.0 / radius)
+            if solved is not None:
+                if callback is not None:
+                    callback()
+                d = np.empty(prob.n_params)
+                d[cam_cols], d[pt_cols] = solved
+                r_t = prob.residuals(x + d, t_fixed)
+                cost_t = 0.5 * float(r_t @ r_t)
+                Jd = J @ d
+                predicted = -float(r @ Jd) - 0.5 * float(Jd @ Jd)
+                rho = (cost - cost_t) / predicted if predicted > 0 else -1.0
+                taken = bool(np.isfinite(cost_t) and rho > LM_MIN_GAIN_RATIO)
+            history.append(cost_t if solved is not None and taken else cost)
+            if not taken:
+                radius /= v
+                v *= 2.0
+                message = "step rejected"
+                if radius < LM_MIN_RADIUS:
+                    return x, {"initial_cost": initial_cost, "cost": cost,
+                               "message": "trust radius below its minimum"}, nfev
+        if not taken:
+            break
+        converged = cost - cost_t <= opts.function_tolerance * cost
+        x, r, cost = x + d, r_t, cost_t
+        radius = min(radius / max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), LM_MAX_RADIUS)
+        v = 2.0
+        message = "step taken"
+        if converged:
+            message = "`ftol` termination condition is satisfied."
+            break
+        if float(np.linalg.norm(d)) <= opts.parameter_tolerance * (
+                opts.parameter_tolerance + float(np.linalg.norm(x))):
+            message = "`xtol` termination condition is satisfied."
+            break
+        J = prob.jacobian(x, t_fixed)
+    return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
+
+
+#: `_solve_lm`: a step is taken when it achieves this fraction of the decrease its model
+#: predicts (Ceres' min_relative_decrease), and the trust radius stays in this range
+LM_MIN_GAIN_RATIO = 1e-3
+LM_MIN_RADIUS = 1e-32
+LM_MAX_RADIUS = 1e16
 
 
 def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,

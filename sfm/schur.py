@@ -38,7 +38,8 @@ from scipy.sparse.linalg import LinearOperator
 from sfm.geometry import segment_sum
 
 __all__ = ["SchurPreconditioner", "ColumnSplit", "ObservationBlocks", "point_blocks",
-           "block_inverse_sqrt", "reduced_camera_system", "pc_scatter_index"]
+           "block_inverse_sqrt", "reduced_camera_system", "pc_scatter_index", "normal_blocks",
+           "DampedNormalEquations", "LM_DIAGONAL_RANGE"]
 
 
 def point_blocks(J_p: csr_matrix, num_points: int, J_pT: csr_matrix | None = None
@@ -233,6 +234,16 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     and the point term of S is one dense product (a few over frame windows on long clips,
     `_subtract_point_term`), which is what BLAS is fast at.
     """
+    Hpp, B, S = normal_blocks(b)
+    Q, Hpp_inv = block_inverse_sqrt(Hpp, point_floor)
+    W = Q @ B  # [P, 3, nc]; S's point term is W^T W
+    _subtract_point_term(S, W, b, b.cam.shape[2])
+    return Q, Hpp_inv @ B, S
+
+
+def normal_blocks(b: ObservationBlocks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """J^T J of per-observation blocks as H_pp [P, 3, 3], H_pc [P, 3, nc] (dense) and H_cc
+    [nc, nc] (the priors' squared weights on its diagonal)."""
     M, _, c = b.cam.shape
     k = b.intr.shape[2]
     F, P = b.num_frames, b.num_points
@@ -240,7 +251,6 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     # pt^T [pt | cam | intr] of every observation [M, 3, 3 + c + k], in one pass
     products = _row_products(b.pt, np.concatenate([b.pt, b.cam, b.intr], axis=2))
     Hpp = segment_sum(products[:, :, :3], b.point, P)  # [P, 3, 3]
-    Q, Hpp_inv = block_inverse_sqrt(Hpp, point_floor)
     # H_pc dense, with c spare columns at the end that take the held frame's products
     # (scattering every observation is cheaper than selecting the free ones first)
     B = np.zeros((P, 3, nc + c))
@@ -249,7 +259,6 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
     if k:
         B[:, :, c * F:nc] = segment_sum(products[:, :, 3 + c:], b.point, P)
     B = B[:, :, :nc]
-    W = Q @ B  # [P, 3, nc]; S's point term is W^T W
     S = np.zeros((nc, nc))
     gram = _gram_by_frame(np.concatenate([b.cam, b.intr], axis=2), b.frame, F)
     blocks = np.arange(F)[:, None] * c + np.arange(c)  # [F, c] columns of each frame
@@ -259,8 +268,59 @@ def reduced_camera_system(b: ObservationBlocks, point_floor: float = 1e-10
         S[c * F:, blocks.reshape(-1)] = gram[1:, :c, c:].reshape(F * c, k).T
         S[c * F:, c * F:] = gram[:, c:, c:].sum(axis=0)
     S.reshape(-1)[::nc + 1] += b.prior_diag
-    _subtract_point_term(S, W, b, c)
-    return Q, Hpp_inv @ B, S
+    return Hpp, B, S
+
+
+#: Marquardt's diagonal D = diag(J^T J) clamped to this range, as Ceres does: a parameter
+#: no residual moves still gets some damping, a huge one no more than this
+LM_DIAGONAL_RANGE = (1e-6, 1e32)
+
+
+class DampedNormalEquations:
+    """Levenberg-Marquardt steps of BA from per-observation blocks: for a damping mu,
+    (J^T J + mu D) [dc; dp] = -[g_c; g_p] with D = diag(J^T J) (`LM_DIAGONAL_RANGE`),
+    solved by eliminating the points (the Schur complement, dense and factored by Cholesky).
+
+    Marquardt's D damps each parameter relative to its own curvature: along a poorly
+    determined direction (a focal and the depths it trades against) the step shrinks while
+    well-determined points still take nearly their Gauss-Newton step. The whitened trust
+    region of `SchurPreconditioner` shrinks every direction alike instead, and on DAVIS
+    blackswan's main BA crept (cost 2,570 -> 2,253 in 50 steps where this takes one step to
+    1,699 and five to 1,564). Built once per Jacobian; each mu costs the point term and a
+    Cholesky factorisation of the nc x nc system.
+    """
+
+    def __init__(self, b: ObservationBlocks, g_c: np.ndarray, g_p: np.ndarray,
+                 point_floor: float = 1e-10) -> None:
+        self.b, self.point_floor = b, point_floor
+        self.Hpp, self.B, self.Hcc = normal_blocks(b)
+        lo, hi = LM_DIAGONAL_RANGE
+        self.D_p = np.clip(np.diagonal(self.Hpp, axis1=1, axis2=2), lo, hi)  # [P, 3]
+        self.D_c = np.clip(np.diag(self.Hcc), lo, hi)  # [nc]
+        self.g_c = np.asarray(g_c, np.float64)
+        self.g_p = np.asarray(g_p, np.float64).reshape(-1, 3)
+
+    def step(self, mu: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(dc [nc], dp [3P]) at damping mu; None when the reduced system is not positive
+        definite (the caller damps more)."""
+        P = self.Hpp.shape[0]
+        Hpp = self.Hpp.copy()
+        Hpp[:, np.arange(3), np.arange(3)] += mu * self.D_p
+        Q, Hpp_inv = block_inverse_sqrt(Hpp, self.point_floor)
+        S = self.Hcc.copy()
+        S.reshape(-1)[::S.shape[0] + 1] += mu * self.D_c
+        _subtract_point_term(S, Q @ self.B, self.b, self.b.cam.shape[2])
+        S += S.T
+        S *= 0.5
+        v = (Hpp_inv @ self.g_p[:, :, None])[:, :, 0]  # H_pp^-1 g_p [P, 3]
+        rhs = -(self.g_c - np.einsum("pin,pi->n", self.B, v))
+        try:
+            L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        dc = scipy.linalg.cho_solve((L, True), rhs, check_finite=False)
+        dp = -(v + (Hpp_inv @ (self.B @ dc)[:, :, None])[:, :, 0])
+        return dc, dp.reshape(3 * P)
 
 
 def pc_scatter_index(frame: np.ndarray, point: np.ndarray, c: int, nc: int) -> np.ndarray:

@@ -70,7 +70,7 @@ def test_schur_from_observation_blocks_matches_the_sparse_build(refine_pp, fix_t
     if refine_k1:
         x[prob.off_k] = 0.05
     J = prob.jacobian(x, t)
-    assert prob._dense_schur() and (prob.anchor_col >= 0) == anchor
+    assert prob.dense_schur() and (prob.anchor_col >= 0) == anchor
     sparse = SchurPreconditioner(J, prob.camera_columns(), prob.point_columns(),
                                  point_floor=1e-10)
     dense = prob.schur(J, 1e-10)
@@ -253,4 +253,36 @@ def test_schur_takes_the_sparse_build_beyond_the_dense_limits(monkeypatch):
     monkeypatch.setattr(ba_module, "DENSE_SCHUR_MAX_ENTRIES", 3 * prob.tracks.size)
     J = prob.jacobian(x, t)
     pre = prob.schur(J, 1e-10)
-    assert not prob._dense_schur() and not isinstance(pre.G, np.ndarray)
+    assert not prob.dense_schur() and not isinstance(pre.G, np.ndarray)
+
+
+@pytest.mark.parametrize("refine_pp,refine_k1,anchor", [(False, False, True),
+                                                         (True, True, True),
+                                                         (False, False, False)])
+def test_damped_step_solves_the_marquardt_system(refine_pp, refine_k1, anchor):
+    from sfm.schur import LM_DIAGONAL_RANGE, DampedNormalEquations
+
+    base, x, t = _problem(loss="cauchy", refine_pp=refine_pp)
+    prob = BAProblem(base.R0, base.obs, np.arange(8), 0, base.tracks, base.camera, True,
+                     refine_k1, False, "cauchy", 1.0, refine_principal_point=refine_pp,
+                     principal_point_prior=0.02 if refine_pp else 0.0,
+                     scale_anchor=(3, 1, float(t[3, 1]), 0.7) if anchor else None)
+    points = np.full((50, 3), np.nan)
+    points[base.tracks] = base.unpack(x, t)[2]
+    x = prob.pack(t, points, base.camera)
+    J = prob.jacobian(x, t)
+    r = prob.residuals(x, t)
+    g = J.T @ r
+    cam, pt = prob.camera_columns(), prob.point_columns()
+    equations = DampedNormalEquations(prob.observation_blocks(J), g[cam], g[pt], 0.0)
+    H = (J.T @ J).toarray()
+    D = np.clip(np.diag(H), *LM_DIAGONAL_RANGE)
+    for mu in (1e-3, 0.5, 30.0):
+        dc, dp = equations.step(mu)
+        d = np.empty(prob.n_params)
+        d[cam], d[pt] = dc, dp
+        expected = np.linalg.solve(H + mu * np.diag(D), -g)
+        np.testing.assert_allclose(d, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())
+    # more damping: a shorter step, turned towards the (diagonally scaled) gradient
+    short, long_ = equations.step(1e3), equations.step(1e-3)
+    assert np.linalg.norm(np.r_[short]) < np.linalg.norm(np.r_[long_])
