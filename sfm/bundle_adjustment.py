@@ -787,10 +787,9 @@ def _solve_lm(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
     nfev, message = 0, "no step taken"
     history = [cost]  # cost after each trial (rejected ones repeat it)
     while nfev < opts.max_iterations:
-        k = opts.stall_steps
-        if opts.stall_tolerance > 0 and k > 0 and len(history) > k and (
-                history[-k - 1] - history[-1] <= opts.stall_tolerance * history[-k - 1]):
-            message = f"stalled: cost down less than {opts.stall_tolerance:g} in {k} steps"
+        stop = _stalled(history, opts)
+        if stop:
+            message = stop
             break
         g = J.T @ r
         if float(np.max(np.abs(g), initial=0.0)) <= opts.gradient_tolerance:
@@ -827,16 +826,34 @@ def _solve_lm(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
         x, r, cost = x + d, r_t, cost_t
         radius = min(radius / max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), LM_MAX_RADIUS)
         v = 2.0
-        message = "step taken"
-        if converged:
-            message = "`ftol` termination condition is satisfied."
-            break
-        if float(np.linalg.norm(d)) <= opts.parameter_tolerance * (
-                opts.parameter_tolerance + float(np.linalg.norm(x))):
-            message = "`xtol` termination condition is satisfied."
+        stop = _converged(converged, d, x, opts)
+        message = stop or "step taken"
+        if stop:
             break
         J = prob.jacobian(x, t_fixed)
     return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
+
+
+def _stalled(history: list[float], opts: BundleAdjustmentOptions) -> str | None:
+    """The stopping message when the last opts.stall_steps steps (costs in history, one per
+    step) together lowered the cost by less than opts.stall_tolerance of it (0: never)."""
+    k = opts.stall_steps
+    if opts.stall_tolerance > 0 and k > 0 and len(history) > k and (
+            history[-k - 1] - history[-1] <= opts.stall_tolerance * history[-k - 1]):
+        return f"stalled: cost down less than {opts.stall_tolerance:g} in {k} steps"
+    return None
+
+
+def _converged(cost_converged: bool, step: np.ndarray, x: np.ndarray,
+               opts: BundleAdjustmentOptions) -> str | None:
+    """The stopping message after a step taken (step [n], x [n] after it): ftol when the
+    cost converged, xtol when the step is below opts.parameter_tolerance of x; else None."""
+    if cost_converged:
+        return "`ftol` termination condition is satisfied."
+    if float(np.linalg.norm(step)) <= opts.parameter_tolerance * (
+            opts.parameter_tolerance + float(np.linalg.norm(x))):
+        return "`xtol` termination condition is satisfied."
+    return None
 
 
 #: `_solve_lm`: a step is taken when it achieves this fraction of the decrease its model
@@ -867,10 +884,9 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
     radius, nfev, message = 1.0, 0, "no step taken"
     history = [cost]  # cost after each step (rejected steps repeat it)
     while nfev < opts.max_iterations:
-        k = opts.stall_steps
-        if opts.stall_tolerance > 0 and k > 0 and len(history) > k and (
-                history[-k - 1] - history[-1] <= opts.stall_tolerance * history[-k - 1]):
-            message = f"stalled: cost down less than {opts.stall_tolerance:g} in {k} steps"
+        stop = _stalled(history, opts)
+        if stop:
+            message = stop
             break
         pre = prob.schur(J, opts.schur_point_floor)
         g_norm = float(np.linalg.norm(pre.from_x_dual(J.T @ r)))
@@ -943,13 +959,9 @@ def _solve_schur(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
             radius = min(2.0 * radius, 1e3)
         converged = actual <= opts.function_tolerance * cost
         cost = float(res.cost)
-        message = res.message
-        if converged:
-            message = "`ftol` termination condition is satisfied."
-            break
-        if float(np.linalg.norm(step)) <= opts.parameter_tolerance * (
-                opts.parameter_tolerance + float(np.linalg.norm(x))):
-            message = "`xtol` termination condition is satisfied."
+        stop = _converged(converged, step, x, opts)
+        message = stop or res.message
+        if stop:
             break
     return x, {"initial_cost": initial_cost, "cost": cost, "message": message}, nfev
 
