@@ -812,14 +812,14 @@ def _solve_lm(prob: BAProblem, x_ref: np.ndarray, t_fixed: np.ndarray,
                 predicted = -float(r @ Jd) - 0.5 * float(Jd @ Jd)
                 rho = (cost - cost_t) / predicted if predicted > 0 else -1.0
                 taken = bool(np.isfinite(cost_t) and rho > LM_MIN_GAIN_RATIO)
-            history.append(cost_t if solved is not None and taken else cost)
+            history.append(cost_t if taken else cost)
             if not taken:
                 radius /= v
                 v *= 2.0
                 message = "step rejected"
                 if radius < LM_MIN_RADIUS:
-                    return x, {"initial_cost": initial_cost, "cost": cost,
-                               "message": "trust radius below its minimum"}, nfev
+                    message = "trust radius below its minimum"
+                    break
         if not taken:
             break
         converged = cost - cost_t <= opts.function_tolerance * cost

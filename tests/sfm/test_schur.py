@@ -285,4 +285,4 @@ def test_damped_step_solves_the_marquardt_system(refine_pp, refine_k1, anchor):
         np.testing.assert_allclose(d, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())
     # more damping: a shorter step, turned towards the (diagonally scaled) gradient
     short, long_ = equations.step(1e3), equations.step(1e-3)
-    assert np.linalg.norm(np.r_[short]) < np.linalg.norm(np.r_[long_])
+    assert np.linalg.norm(np.concatenate(short)) < np.linalg.norm(np.concatenate(long_))
