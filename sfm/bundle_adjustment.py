@@ -43,6 +43,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 import scipy.linalg
@@ -153,6 +154,21 @@ class BundleAdjustmentOptions:
     lm_initial_radius: float = 1e4
     #: drop observations above this reprojection error between solves
     max_reproj_error_px: float = 4.0
+    #: with the focal (k1, principal point) free: the first round solves with them held,
+    #: then frees them from there. The whitened trust region only shortens the Gauss-
+    #: Newton step, never turns it: where the camera's direction is flat and nonlinear
+    #: (forward motion) a first step that moves the focal far is rejected again and again,
+    #: and the poses and points stall with it (KITTI's full-width tracks: 0.167 -> 0.022 m).
+    #: Off by default: on the saved clips the generated rows improve (median ATE 1.55 ->
+    #: 0.78 %) but the SfM is 47 % slower there, KITTI's default tracks get worse and three
+    #: DAVIS focals move 1.4-3x (docs/benchmarks.md, twenty-ninth session)
+    hold_camera_first: bool = False
+    #: with the focal (k1, principal point) free: when the first round stalls having lowered
+    #: the cost by less than camera_stall_rescue_gain, it is solved again from the start
+    #: as hold_camera_first does, and the lower of the two costs is kept (off by default:
+    #: it changes no generated clip's result, for 25 % more SfM time)
+    camera_stall_rescue: bool = False
+    camera_stall_rescue_gain: float = 0.01
     #: solve-then-drop rounds (1 = a single solve, no dropping)
     num_rounds: int = 3
     #: points need this many observations to stay in the problem
@@ -695,12 +711,24 @@ def bundle_adjust(
         t_start = time.perf_counter()
         anchor = (scale_anchor(R, t, frames, root)
                   if opts.fix_scale and not opts.fix_translations else None)
-        prob = BAProblem(R, sub, frames, root, tracks, cam, opts.refine_focal, opts.refine_k1,
-                         opts.fix_translations, opts.loss, opts.loss_scale_px,
-                         opts.refine_principal_point, _pp_prior(opts), anchor)
-        x_ref = prob.pack(t, X, cam)
+        problem = partial(_round_problem, obs=sub, frames=frames, root=root, tracks=tracks,
+                          camera=cam, opts=opts, anchor=anchor)
+        free_camera = opts.refine_focal or opts.refine_k1 or opts.refine_principal_point
+        if rnd == 0 and opts.hold_camera_first and free_camera:
+            prob, x, res, nfev, t = _held_then_free(problem, R, t, X, cam, opts, callback)
+        else:
+            prob = problem(R, True)
+            x, res, nfev = _solve(prob, prob.pack(t, X, cam), t, opts, callback)
+            if (rnd == 0 and opts.camera_stall_rescue and free_camera
+                    and res["message"].startswith("stalled")
+                    and res["cost"] > (1 - opts.camera_stall_rescue_gain) * res["initial_cost"]):
+                rescue = _held_then_free(problem, R, t, X, cam, opts, callback)
+                nfev += rescue[3]
+                logger.debug("BA round 0 stalled at %.6g: from the held-camera solve %.6g",
+                             res["cost"], rescue[2]["cost"])
+                if rescue[2]["cost"] < res["cost"]:
+                    prob, x, res, _, t = rescue
         t_fixed = t
-        x, res, nfev = _solve(prob, x_ref, t_fixed, opts, callback)
         initial_cost = res["initial_cost"]
         solve_time += time.perf_counter() - t_start
         n_eval += nfev
@@ -726,6 +754,36 @@ def bundle_adjust(
     return BundleAdjustmentResult(R=R, t=t, points=X, camera=cam, obs_inlier=active,
                                   initial_cost=initial_cost, final_cost=final_cost,
                                   num_evaluations=n_eval, solve_time_s=solve_time, status=status)
+
+
+def _round_problem(R: np.ndarray, free: bool, *, obs: Observations, frames: np.ndarray,
+                   root: int, tracks: np.ndarray, camera: Camera,
+                   opts: BundleAdjustmentOptions, anchor) -> BAProblem:
+    """One round's BAProblem from rotations R [T, 3, 3], with the camera free as opts says
+    when free, else held."""
+    return BAProblem(R, obs, frames, root, tracks, camera, free and opts.refine_focal,
+                     free and opts.refine_k1, opts.fix_translations, opts.loss,
+                     opts.loss_scale_px, free and opts.refine_principal_point,
+                     _pp_prior(opts), anchor)
+
+
+def _held_then_free(problem: Callable[[np.ndarray, bool], BAProblem], R: np.ndarray,
+                    t: np.ndarray, X: np.ndarray, cam: Camera, opts: BundleAdjustmentOptions,
+                    callback: Callable[[], None] | None
+                    ) -> tuple[BAProblem, np.ndarray, dict, int, np.ndarray]:
+    """One solve with the camera held, then one with it free from there (see
+    BundleAdjustmentOptions.hold_camera_first). problem(R0, free) builds the round's
+    problem; R [T, 3, 3], t [T, 3], X [N, 3] the start. Returns the free problem, its solution, its
+    result (initial cost: the held solve's), the evaluations of both and the translations
+    [T, 3] the free problem is relative to."""
+    held = problem(R, False)
+    xh, res_h, nfev_h = _solve(held, held.pack(t, X, cam), t, opts, callback)
+    R_h, t_h, X_h = held.unpack(xh, t)[:3]
+    X = X.copy()
+    X[held.tracks] = X_h
+    prob = problem(R_h, True)
+    x, res, nfev = _solve(prob, prob.pack(t_h, X, cam), t_h, opts, callback)
+    return prob, x, dict(res, initial_cost=res_h["initial_cost"]), nfev_h + nfev, t_h
 
 
 def _lsmr_options(opts: BundleAdjustmentOptions) -> dict:

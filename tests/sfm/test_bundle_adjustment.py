@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import pose_errors
@@ -252,3 +254,57 @@ def test_levenberg_marquardt_walks_the_focal_valley_in_fewer_steps():
     with pytest.raises(ValueError, match="schur_step"):
         bundle_adjust(cfw[:, :3, :3], cfw[:, :3, 3], clip.points_world[:, 0].astype(float),
                       cam0, obs, 0, BundleAdjustmentOptions(schur_step="dogleg"))
+
+
+def test_hold_camera_first_solves_with_the_camera_held_then_frees_it():
+    """hold_camera_first: the first round is a solve with the focal held, then one with it
+    free from there (the same as the two BAs run one after the other); later rounds and a
+    BA that holds the camera anyway are unchanged."""
+    clip, cfw, obs, cam0 = _focal_valley_problem()
+    R, t, X = cfw[:, :3, :3], cfw[:, :3, 3], clip.points_world[:, 0].astype(float)
+    one = dict(num_rounds=1, max_iterations=30, preconditioner="schur")
+    both = bundle_adjust(R, t, X, cam0, obs, 0,
+                         BundleAdjustmentOptions(hold_camera_first=True, **one))
+    held = bundle_adjust(R, t, X, cam0, obs, 0,
+                         BundleAdjustmentOptions(refine_focal=False, **one))
+    then = bundle_adjust(held.R, held.t, held.points, cam0, obs, 0,
+                         BundleAdjustmentOptions(**one))
+    assert held.camera.fx == cam0.fx and both.camera.fx != cam0.fx
+    assert both.camera.fx == pytest.approx(then.camera.fx, rel=1e-6)
+    assert both.final_cost == pytest.approx(then.final_cost, rel=1e-6)
+    np.testing.assert_allclose(both.t, then.t, rtol=1e-6, atol=1e-9)
+    assert both.num_evaluations == held.num_evaluations + then.num_evaluations
+    for opts in (BundleAdjustmentOptions(refine_focal=False, **one),
+                 BundleAdjustmentOptions(refine_focal=False, num_rounds=2)):
+        plain = bundle_adjust(R, t, X, cam0, obs, 0, opts)
+        flagged = bundle_adjust(R, t, X, cam0, obs, 0, replace(opts, hold_camera_first=True))
+        np.testing.assert_array_equal(plain.t, flagged.t)
+        assert plain.final_cost == flagged.final_cost
+
+
+def test_camera_stall_rescue_keeps_the_lower_of_the_two_starts():
+    """camera_stall_rescue: a first round that stalls with little gain is solved again with
+    the camera held first, and the lower cost of the two is kept (a round whose gain is
+    enough is left as it is). Stall tests that fire early force both outcomes: after 2
+    steps the free solve is ahead, after 4 the held-first one."""
+    clip, cfw, obs, cam0 = _focal_valley_problem()
+    R, t, X = cfw[:, :3, :3], cfw[:, :3, 3], clip.points_world[:, 0].astype(float)
+    for steps, held_first_wins in ((2, False), (4, True)):
+        one = dict(num_rounds=1, max_iterations=30, preconditioner="schur",
+                   stall_steps=steps, stall_tolerance=0.5)
+        free = bundle_adjust(R, t, X, cam0, obs, 0, BundleAdjustmentOptions(**one))
+        first = bundle_adjust(R, t, X, cam0, obs, 0,
+                              BundleAdjustmentOptions(hold_camera_first=True, **one))
+        assert free.status.startswith("stalled")
+        assert (first.final_cost < free.final_cost) == held_first_wins
+        rescued = bundle_adjust(R, t, X, cam0, obs, 0, BundleAdjustmentOptions(
+            camera_stall_rescue=True, camera_stall_rescue_gain=1.0, **one))
+        best = first if held_first_wins else free
+        assert rescued.final_cost == pytest.approx(best.final_cost, rel=1e-9)
+        np.testing.assert_allclose(rescued.t, best.t, rtol=1e-9, atol=1e-12)
+        assert rescued.camera.fx == pytest.approx(best.camera.fx, rel=1e-9)
+        assert rescued.num_evaluations == free.num_evaluations + first.num_evaluations
+        never = bundle_adjust(R, t, X, cam0, obs, 0, BundleAdjustmentOptions(
+            camera_stall_rescue=True, camera_stall_rescue_gain=0.0, **one))
+        assert never.final_cost == free.final_cost
+        assert never.num_evaluations == free.num_evaluations
