@@ -773,9 +773,9 @@ def _held_then_free(problem: Callable[[np.ndarray, bool], BAProblem], R: np.ndar
                     ) -> tuple[BAProblem, np.ndarray, dict, int, np.ndarray]:
     """One solve with the camera held, then one with it free from there (see
     BundleAdjustmentOptions.hold_camera_first). problem(R0, free) builds the round's
-    problem; R [T, 3, 3], t [T, 3], X [N, 3] the start. Returns the free problem, its solution, its
-    result (initial cost: the held solve's), the evaluations of both and the translations
-    [T, 3] the free problem is relative to."""
+    problem; R [T, 3, 3], t [T, 3], X [N, 3] the start. Returns the free problem, its
+    solution, its result (initial cost: the held solve's), the evaluations of both and the
+    translations [T, 3] the free problem is relative to."""
     held = problem(R, False)
     xh, res_h, nfev_h = _solve(held, held.pack(t, X, cam), t, opts, callback)
     R_h, t_h, X_h = held.unpack(xh, t)[:3]
