@@ -722,12 +722,13 @@ def bundle_adjust(
             if (rnd == 0 and opts.camera_stall_rescue and free_camera
                     and res["message"].startswith("stalled")
                     and res["cost"] > (1 - opts.camera_stall_rescue_gain) * res["initial_cost"]):
-                rescue = _held_then_free(problem, R, t, X, cam, opts, callback)
-                nfev += rescue[3]
+                prob_h, x_h, res_h, nfev_h, t_h = _held_then_free(problem, R, t, X, cam, opts,
+                                                                  callback)
+                nfev += nfev_h
                 logger.debug("BA round 0 stalled at %.6g: from the held-camera solve %.6g",
-                             res["cost"], rescue[2]["cost"])
-                if rescue[2]["cost"] < res["cost"]:
-                    prob, x, res, _, t = rescue
+                             res["cost"], res_h["cost"])
+                if res_h["cost"] < res["cost"]:
+                    prob, x, res, t = prob_h, x_h, res_h, t_h
         t_fixed = t
         initial_cost = res["initial_cost"]
         solve_time += time.perf_counter() - t_start
