@@ -15,8 +15,9 @@
 
 When the focal search's scores have a second basin nearly as good as the best, stages 2-7
 run from both focals and the run fitting every static observation better is kept
-(sfm.focal_hypotheses); the second basin's run stops early when its BA heads for the best
-basin's focal.
+(sfm.focal_hypotheses), or the second basin's camera path when the best basin's run ends
+rotation-only; the second basin's run stops early when its BA heads for the best basin's
+focal.
 
 A run that ends rotation-only, registers under 80 % of the frames or finds no verified
 pair runs once more with relaxed view-graph thresholds, kept when it gives a camera path
@@ -153,6 +154,12 @@ class PipelineOptions:
     #: the second basin's run stops when its first BA moves the focal nearer the best
     #: basin's start than its own (it would repeat the best basin's run, slowly)
     focal_second_basin_abandon: bool = True
+    #: when the best basin's run ends rotation-only, the second basin's run is awaited and
+    #: kept if it gives a 3D path (else the rotation-only result stands), as the retry
+    #: (sfm.retry) prefers a path to rotations only. On mover_dominated_1000000003 it
+    #: replaces the retry: SfM 34 -> 12 s, ATE 4.89 / 6.67 -> 6.22 % under two BLAS kernel
+    #: families; the 15 real clips unchanged (docs/benchmarks.md, thirtieth session)
+    focal_second_basin_after_rotation: bool = True
     #: the two runs are compared on at most this many observations (every k-th track)
     focal_hypothesis_max_observations: int = 100_000
     #: 'focal_search' (candidates scored by a subset reconstruction, see sfm.focal_search)
@@ -559,7 +566,10 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
     try:
         first = _attempt_at(ts, static, camera, given, run_opts, run, stats)
         # a first run without a 3D path has nothing to compare with: the second is dropped
-        if isinstance(first, SfmError) or first.status == "ok":
+        # (or, with focal_second_basin_after_rotation, is the 3D path)
+        rotation_only = isinstance(first, Reconstruction) and first.status == "pure_rotation"
+        if isinstance(first, SfmError) or first.status == "ok" or (
+                rotation_only and opts.focal_second_basin_after_rotation):
             # the child reports no progress: say what is awaited, and let a progress
             # callback cancel meanwhile (the demo clip: 22 s of waiting)
             second, second_timings = background.result(
@@ -571,7 +581,8 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
                     second.timings_s = run.timings
     finally:
         background.cancel()
-    if isinstance(first, SfmError) and isinstance(second, SecondBasinAbandoned):
+    if (isinstance(first, SfmError) or rotation_only) and isinstance(
+            second, SecondBasinAbandoned):
         # it headed for a basin whose run failed: it is the only answer left, so finish it
         second = _attempt_at(ts, static, second_camera, given, opts, run,
                              stats_of_second(None))
@@ -582,6 +593,12 @@ def _reconstruct_two_basins(ts: TrackSet, static: np.ndarray, camera: Camera,
         second.stats["focal_hypotheses"] = {**starts, "first_failed": str(first), "kept": 1}
         return second
     if first.status != "ok":
+        if isinstance(second, Reconstruction) and second.status == "ok":
+            logger.info("the run from the best basin ended %s: keeping the second basin's",
+                        first.status)
+            second.stats["focal_hypotheses"] = {**starts, "first_status": first.status,
+                                                "kept": 1}
+            return second
         return first
     if isinstance(second, SfmError):
         first.stats["focal_hypotheses"] = {**starts, "second_failed": str(second), "kept": 0}

@@ -478,6 +478,35 @@ def test_a_failed_best_basin_run_leaves_the_second_basin_run(monkeypatch):
     assert len(calls) == 4
 
 
+@pytest.mark.parametrize("after_rotation", [False, True])
+def test_a_rotation_only_best_basin_run_and_the_second_basin(monkeypatch, after_rotation):
+    import sfm.pipeline as pipeline
+
+    clip = make_synthetic_clip(4, num_frames=30, num_tracks=400, motion="orbit")
+    _search_with_two_basins(monkeypatch, 0.8 * clip.K[0, 0], clip.K[0, 0])
+    real = pipeline._reconstruct_at
+    calls = []
+
+    def best_ends_rotation_only(*args):
+        calls.append(args[2].fx)
+        rec = real(*args)
+        if len(calls) == 1:
+            rec.status = "pure_rotation"
+        return rec
+
+    monkeypatch.setattr(pipeline, "_reconstruct_at", best_ends_rotation_only)
+    rec = _run(clip, options=PipelineOptions(
+        focal_second_basin_after_rotation=after_rotation,
+        retry=replace(PipelineOptions().retry, enabled=False)))
+    if not after_rotation:  # the second basin's run is not even made
+        assert calls == [0.8 * clip.K[0, 0]] and rec.status == "pure_rotation"
+        return
+    assert calls == [0.8 * clip.K[0, 0], clip.K[0, 0]]
+    assert rec.status == "ok" and rec.registered.all()
+    assert rec.stats["focal_hypotheses"]["first_status"] == "pure_rotation"
+    assert rec.stats["focal_hypotheses"]["kept"] == 1
+
+
 def test_the_second_basin_run_is_abandoned_only_when_it_heads_for_the_best_basin():
     from sfm.errors import SecondBasinAbandoned
     from sfm.pipeline import _abandon_second_basin
