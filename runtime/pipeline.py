@@ -54,6 +54,21 @@ log = logging.getLogger(__name__)
 SEGMENTATION_MODES = ("learned", "epipolar", "tracker")
 TRACKERS = ("datap", "lk")
 LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long side
+#: ... but with at least this short side: KITTI's 1226x370 frames would shrink to 480x145,
+#: where LK's tracks cost the SfM (KITTI 06: ATE 0.090 m at 480x145, 0.064 m at 795x240;
+#: docs/benchmarks.md, twenty-ninth and thirtieth sessions)
+LK_MIN_SHORT_SIDE = 240
+
+
+def lk_work_size(read_size: tuple[int, int]) -> tuple[int, int]:
+    """The classical tracker's frame size (W, H) for frames of read_size (W, H): long side
+    LK_LONG_SIDE, short side at least LK_MIN_SHORT_SIDE, never larger than read_size."""
+    size = fit_long_side(read_size, LK_LONG_SIDE)
+    short = min(read_size)
+    if min(size) >= LK_MIN_SHORT_SIDE or short <= min(size):
+        return size
+    scale = min(LK_MIN_SHORT_SIDE, short) / short
+    return max(int(round(read_size[0] * scale)), 1), max(int(round(read_size[1] * scale)), 1)
 
 
 @dataclass(frozen=True)
@@ -214,7 +229,7 @@ class Pipeline:
         if self._tracker is not None:
             return self._tracker
         if self.options.tracker == "lk":
-            return LkTracker(fit_long_side(read_size, LK_LONG_SIDE))
+            return LkTracker(lk_work_size(read_size))
         self._tracker = OnnxTracker(self.options.model_dir, threads=self.options.threads)
         return self._tracker
 

@@ -238,3 +238,19 @@ def test_tracks_the_sfm_finds_moving_become_dynamic(easy_clip, monkeypatch, tmp_
     kept = _lk_pipeline(relabel=None).run(easy_clip.frames, fps=easy_clip.fps, progress=False)
     assert len(calls) == 1 and not kept.moving_after_sfm.any()
     assert kept.summary()["tracks_moving_after_sfm"] == 0
+
+
+@pytest.mark.parametrize("read_size, work_size", [
+    ((320, 240), (320, 240)),    # small enough already
+    ((854, 480), (480, 270)),    # long side 480
+    ((368, 480), (368, 480)),
+    ((1226, 370), (795, 240)),   # KITTI: 480x145 would be too short
+    ((370, 1226), (240, 795)),
+    ((2000, 100), (2000, 100)),  # never above the frames' own size
+])
+def test_the_classical_tracker_keeps_a_short_side_of_240(read_size, work_size):
+    from runtime.pipeline import lk_work_size
+
+    assert lk_work_size(read_size) == work_size
+    tracker = Pipeline(PipelineOptions(tracker="lk")).tracker(read_size)
+    assert tuple(tracker.input_size) == work_size
