@@ -29,6 +29,9 @@ def alternative_focal(candidates_px: np.ndarray, scores: np.ndarray,
     Candidates are taken in focal order; a failed candidate (nan score) counts as the
     worst, so it separates basins. A local minimum scores no more than its neighbours;
     it is another basin when a candidate between it and the best scores worse than both.
+    The first and last candidates are no other basin: there the scores may go on falling
+    beyond the searched range (a focal valley running out of it, as on forward motion:
+    KITTI 06's search range ends at 2,765 px, which fits its tracks as well as 705 px).
 
     Args:
         candidates_px: [G] focals, pixels. scores: [G] their scores (nan: failed).
@@ -47,6 +50,7 @@ def alternative_focal(candidates_px: np.ndarray, scores: np.ndarray,
     f, s = f[order], np.where(np.isfinite(s[order]), s[order], np.inf)
     padded = np.concatenate([[np.inf], s, [np.inf]])
     minima = np.flatnonzero((s <= padded[:-2]) & (s <= padded[2:]) & np.isfinite(s))
+    minima = minima[(minima > 0) & (minima < len(s) - 1)]
     best = int(np.argmin(s))
 
     def separated(i: int) -> bool:

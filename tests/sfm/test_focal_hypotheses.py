@@ -19,7 +19,10 @@ from sfm.triangulation import TriangulationOptions
     # a failed candidate separates basins
     ([100, 150, 200, 300], [0.44, np.nan, 0.50, 0.80], 1.5, 200.0),
     # of two other basins the better one
-    ([100, 150, 200, 300, 450], [0.60, 2.0, 0.44, 1.0, 0.55], 1.5, 450.0),
+    ([50, 100, 150, 200, 300, 450, 600], [0.9, 0.60, 2.0, 0.44, 1.0, 0.55, 0.7], 1.5, 450.0),
+    # a minimum at either end of the searched range is no other basin (the scores may
+    # go on falling beyond it)
+    ([100, 150, 200, 300, 450], [0.60, 2.0, 0.44, 1.0, 0.55], 1.5, np.nan),
     # equal neighbours are one flat basin, not two
     ([100, 150, 200], [0.44, 0.44, 0.90], 1.5, np.nan),
     # nothing scored

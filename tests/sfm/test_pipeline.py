@@ -332,8 +332,11 @@ def _search_with_two_basins(monkeypatch, best_px: float, second_px: float) -> No
     from sfm.focal_search import FocalSearchResult
 
     between = float(np.sqrt(best_px * second_px))
-    candidates = np.sort([best_px, between, second_px])
-    scores = np.where(candidates == best_px, 0.5, np.where(candidates == between, 2.0, 0.6))
+    # worse candidates beyond both: a minimum at the range's end is no basin
+    lo, hi = min(best_px, second_px) / 1.5, max(best_px, second_px) * 1.5
+    candidates = np.sort([lo, best_px, between, second_px, hi])
+    scores = np.select([candidates == best_px, candidates == between, candidates == second_px],
+                       [0.5, 2.0, 0.6], 3.0)
     monkeypatch.setattr(pipeline, "search_focal", lambda *a, **k: FocalSearchResult(
         best_px, candidates, scores, int(np.argmin(scores)), False))
 
