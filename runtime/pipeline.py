@@ -55,8 +55,8 @@ SEGMENTATION_MODES = ("learned", "epipolar", "tracker")
 TRACKERS = ("datap", "lk")
 LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long side
 #: ... but with at least this short side: KITTI's 1226x370 frames would shrink to 480x145,
-#: where LK's tracks cost the SfM (KITTI 06: ATE 0.090 m at 480x145, 0.064 m at 795x240;
-#: docs/benchmarks.md, twenty-ninth and thirtieth sessions)
+#: where LK's tracks cost the SfM (KITTI 06 end to end: ATE 0.090 m at 480x145, 0.058 m at
+#: 795x240; docs/benchmarks.md, twenty-ninth and thirtieth sessions)
 LK_MIN_SHORT_SIDE = 240
 
 
