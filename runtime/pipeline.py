@@ -64,11 +64,10 @@ def lk_work_size(read_size: tuple[int, int]) -> tuple[int, int]:
     """The classical tracker's frame size (W, H) for frames of read_size (W, H): long side
     LK_LONG_SIDE, short side at least LK_MIN_SHORT_SIDE, never larger than read_size."""
     size = fit_long_side(read_size, LK_LONG_SIDE)
-    short = min(read_size)
-    if min(size) >= LK_MIN_SHORT_SIDE or short <= min(size):
+    if min(size) >= LK_MIN_SHORT_SIDE:
         return size
-    scale = min(LK_MIN_SHORT_SIDE, short) / short
-    return max(int(round(read_size[0] * scale)), 1), max(int(round(read_size[1] * scale)), 1)
+    # the long side that gives the short side LK_MIN_SHORT_SIDE (fit_long_side never enlarges)
+    return fit_long_side(read_size, round(max(read_size) * LK_MIN_SHORT_SIDE / min(read_size)))
 
 
 @dataclass(frozen=True)
