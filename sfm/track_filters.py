@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import chdtrc  # = scipy.stats.chi2.sf, without scipy.stats' 0.45 s import
+from scipy.special import chdtrc, chdtri  # chi2.sf and .isf, without scipy.stats' 0.45 s import
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
            "NeighbourVoteOptions", "neighbour_vote", "image_neighbours",
-           "noise_sigma_px", "inconsistent_tracks"]
+           "noise_sigma_px", "track_noise_sigma_px", "inconsistent_tracks"]
 
 
 @dataclass
@@ -120,6 +120,28 @@ def noise_sigma_px(error_px: np.ndarray) -> float:
     return float(np.sqrt(np.median(e * e) / (2.0 * np.log(2.0))))
 
 
+def track_noise_sigma_px(sq_px2: np.ndarray, dof: np.ndarray) -> float:
+    """Robust per-axis noise sigma from BA-fitted tracks' summed squared errors.
+
+    A fitted track's sum |e|^2 / sigma^2 is chi-square with dof = 2L - 3 degrees of
+    freedom, not 2L: on short tracks BA absorbs much of the noise (a 2-view track keeps a
+    quarter of it), so the per-observation `noise_sigma_px` underestimates sigma there and
+    the test then rejects the long tracks. This is the sigma at which half the tracks'
+    p-values lie on either side, i.e. the median over tracks of sqrt(sq / median(chi2(dof))).
+
+    Args:
+        sq_px2: [N] each track's sum of squared error norms, pixels^2.
+        dof: [N] its degrees of freedom (positive).
+    Returns:
+        sigma in pixels (nan when no track).
+    """
+    sq = np.asarray(sq_px2, dtype=np.float64)
+    if sq.size == 0:
+        return float("nan")
+    per_track = sq / chdtri(np.asarray(dof, dtype=np.float64), 0.5)
+    return float(np.sqrt(np.median(per_track)))
+
+
 def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int,
                         options: TrackRejectionOptions | None = None,
                         sigma_px: float | None = None) -> tuple[np.ndarray, float]:
@@ -133,7 +155,7 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
     Args:
         track: [M] track index of each observation. error_px: [M] its error norm, pixels.
         num_tracks: N. options: test level and sigma iterations.
-        sigma_px: the noise level; None: estimated (noise_sigma_px, at least
+        sigma_px: the noise level; None: estimated (track_noise_sigma_px, at least
             options.min_sigma_px), then re-estimated without the rejected tracks.
     Returns:
         rejected [N] bool (tracks with at least two observations only), sigma_px used.
@@ -150,21 +172,23 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
     dof = np.maximum(2 * count - 3, 1)
     rejected = np.zeros(num_tracks, bool)
     fixed = sigma_px is not None
-    sigma = float(sigma_px) if fixed else max(noise_sigma_px(e), opts.min_sigma_px)
+    tested = count >= 2
+    sigma = float(sigma_px) if fixed else max(track_noise_sigma_px(sq[tested], dof[tested]),
+                                               opts.min_sigma_px)
     if not np.isfinite(sigma) or sigma <= 0:
         return rejected, sigma
     for _ in range(1 if fixed else max(opts.num_sigma_iterations, 1)):
         p = chdtrc(dof, sq / sigma**2)
-        rejected = (count >= 2) & (p < opts.max_p_value)
+        rejected = tested & (p < opts.max_p_value)
         if fixed:
             break
-        kept = ~rejected[track]
-        new_sigma = max(noise_sigma_px(e[kept]), opts.min_sigma_px) if kept.any() else sigma
+        kept = tested & ~rejected
+        new_sigma = (max(track_noise_sigma_px(sq[kept], dof[kept]), opts.min_sigma_px)
+                     if kept.any() else sigma)
         if not np.isfinite(new_sigma) or abs(new_sigma - sigma) < 1e-3 * sigma:
             break
         sigma = new_sigma
-    tested = int((count >= 2).sum())
-    cap = int(opts.max_reject_fraction * tested)
+    cap = int(opts.max_reject_fraction * tested.sum())
     if rejected.sum() > cap:
         p = np.where(rejected, chdtrc(dof, sq / sigma**2), np.inf)
         keep_rejected = np.zeros(num_tracks, bool)

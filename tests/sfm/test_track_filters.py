@@ -49,6 +49,50 @@ def test_noise_sigma_closed_form():
     assert np.isnan(noise_sigma_px(np.array([np.inf])))
 
 
+def _fitted_track_errors(rng, lengths: np.ndarray, sigma: float):
+    """(track [M], error_px [M]) for linearised BA-fitted tracks: each track's 2L noise
+    components, N(0, sigma^2), with their projection on a random 3-dim subspace (its
+    point's Jacobian) removed, so the squared errors sum to sigma^2 chi-square(2L - 3)."""
+    errors = []
+    for L in lengths:
+        noise = rng.normal(0, sigma, 2 * L)
+        J = rng.normal(size=(2 * L, 3))
+        residual = noise - J @ np.linalg.lstsq(J, noise, rcond=None)[0]
+        errors.append(np.linalg.norm(residual.reshape(L, 2), axis=1))
+    return np.repeat(np.arange(len(lengths)), lengths), np.concatenate(errors)
+
+
+def test_track_noise_sigma_counts_what_the_fit_absorbs():
+    from scipy.stats import chi2
+
+    from sfm.track_filters import noise_sigma_px, track_noise_sigma_px
+
+    rng = np.random.default_rng(3)
+    lengths = rng.choice([2, 3, 4, 8, 20], 5_000, p=[0.4, 0.2, 0.2, 0.1, 0.1])
+    track, e = _fitted_track_errors(rng, lengths, 0.8)
+    sq = np.bincount(track, e * e)
+    assert track_noise_sigma_px(sq, 2 * lengths - 3) == pytest.approx(0.8, rel=0.02)
+    # the per-observation estimate sees only (2L - 3) / 2L of the noise: far too low here
+    assert noise_sigma_px(e) < 0.7
+    # one track: the sigma that puts its chi-square value at the median
+    assert track_noise_sigma_px(np.array([5.0]), np.array([3])) == pytest.approx(
+        np.sqrt(5.0 / chi2.median(3)))
+    assert np.isnan(track_noise_sigma_px(np.array([]), np.array([])))
+
+
+def test_short_tracks_do_not_get_the_long_ones_rejected():
+    from sfm.track_filters import inconsistent_tracks
+
+    rng = np.random.default_rng(4)
+    lengths = np.where(np.arange(3000) < 2400, 2, 15)  # mostly 2-view tracks, as on KITTI
+    track, e = _fitted_track_errors(rng, lengths, 1.0)
+    rejected, sigma = inconsistent_tracks(track, e, len(lengths))
+    assert sigma == pytest.approx(1.0, rel=0.05)
+    # at p < 1e-4 about none of the 600 long tracks; the per-observation sigma (0.66 px
+    # here) rejected 159 of them
+    assert rejected[2400:].sum() <= 2
+
+
 def test_inconsistent_tracks_rejects_inflated_errors():
     from sfm.track_filters import TrackRejectionOptions, inconsistent_tracks
 
