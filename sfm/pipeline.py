@@ -75,9 +75,9 @@ from sfm.track_filters import (
     NeighbourVoteOptions,
     TrackRejectionOptions,
     TrackSelectionOptions,
+    fitted_noise_sigma_px,
     inconsistent_tracks,
     neighbour_vote,
-    noise_sigma_px,
     select_tracks,
 )
 from sfm.triangulation import (
@@ -1174,7 +1174,8 @@ def _check_principal_point(ba: BundleAdjustmentResult, obs: Observations, root: 
         return ba, ba_opts
     inl = obs.subset(ba.obs_inlier)
     err, _ = reprojection_errors(ba.R, ba.t, ba.camera.K, inl, ba.points, ba.camera.k1)
-    sigma = max(noise_sigma_px(err), opts.track_rejection.min_sigma_px)
+    sigma = max(fitted_noise_sigma_px(inl.track, err, int(inl.track.max()) + 1),
+                opts.track_rejection.min_sigma_px)
     data_only = replace(ba_opts, principal_point_prior=0.0, principal_point_prior_xy=None)
     try:
         std = principal_point_std_px(ba.R, ba.t, ba.points, ba.camera, inl, root, data_only,

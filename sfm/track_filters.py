@@ -9,7 +9,8 @@ from scipy.special import chdtrc, chdtri  # chi2.sf and .isf, without scipy.stat
 
 __all__ = ["TrackSelectionOptions", "select_tracks", "TrackRejectionOptions",
            "NeighbourVoteOptions", "neighbour_vote", "image_neighbours",
-           "noise_sigma_px", "track_noise_sigma_px", "inconsistent_tracks"]
+           "noise_sigma_px", "track_noise_sigma_px", "fitted_noise_sigma_px",
+           "inconsistent_tracks"]
 
 
 @dataclass
@@ -142,6 +143,30 @@ def track_noise_sigma_px(sq_px2: np.ndarray, dof: np.ndarray) -> float:
     return float(np.sqrt(np.median(per_track)))
 
 
+def fitted_noise_sigma_px(track: np.ndarray, error_px: np.ndarray, num_tracks: int) -> float:
+    """`track_noise_sigma_px` from per-observation errors of BA-fitted tracks.
+
+    track: [M] track index of each observation; error_px: [M] its error norm, pixels
+    (non-finite ignored); num_tracks: N. Tracks with under two observations are left out.
+    """
+    count, sq, dof = _track_sums(track, error_px, num_tracks)
+    tested = count >= 2
+    return track_noise_sigma_px(sq[tested], dof[tested])
+
+
+def _track_sums(track: np.ndarray, error_px: np.ndarray,
+                num_tracks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per track [N]: finite observations, their summed squared errors, and 2L - 3."""
+    track = np.asarray(track, dtype=np.int64)
+    e = np.asarray(error_px, dtype=np.float64)
+    if track.shape != e.shape:
+        raise ValueError(f"track and error_px must have one shape, got {track.shape}, {e.shape}")
+    ok = np.isfinite(e)
+    count = np.bincount(track[ok], minlength=num_tracks)
+    sq = np.bincount(track[ok], e[ok] ** 2, minlength=num_tracks)
+    return count, sq, np.maximum(2 * count - 3, 1)
+
+
 def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int,
                         options: TrackRejectionOptions | None = None,
                         sigma_px: float | None = None) -> tuple[np.ndarray, float]:
@@ -161,15 +186,7 @@ def inconsistent_tracks(track: np.ndarray, error_px: np.ndarray, num_tracks: int
         rejected [N] bool (tracks with at least two observations only), sigma_px used.
     """
     opts = options or TrackRejectionOptions()
-    track = np.asarray(track, dtype=np.int64)
-    e = np.asarray(error_px, dtype=np.float64)
-    if track.shape != e.shape:
-        raise ValueError(f"track and error_px must have one shape, got {track.shape}, {e.shape}")
-    ok = np.isfinite(e)
-    track, e = track[ok], e[ok]
-    count = np.bincount(track, minlength=num_tracks)
-    sq = np.bincount(track, e * e, minlength=num_tracks)
-    dof = np.maximum(2 * count - 3, 1)
+    count, sq, dof = _track_sums(track, error_px, num_tracks)
     rejected = np.zeros(num_tracks, bool)
     fixed = sigma_px is not None
     tested = count >= 2

@@ -80,6 +80,23 @@ def test_track_noise_sigma_counts_what_the_fit_absorbs():
     assert np.isnan(track_noise_sigma_px(np.array([]), np.array([])))
 
 
+def test_fitted_noise_sigma_leaves_out_single_views_and_non_finite_errors():
+    from sfm.track_filters import fitted_noise_sigma_px, track_noise_sigma_px
+
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(2, 9, 400)
+    track, e = _fitted_track_errors(rng, lengths, 0.6)
+    sq = np.bincount(track, e * e)
+    expected = track_noise_sigma_px(sq, 2 * lengths - 3)
+    # a one-view track (id 400, zero error after triangulation) and an infinite error
+    # (a point behind a camera) change nothing
+    track2 = np.r_[track, 400, 0]
+    e2 = np.r_[e, 0.0, np.inf]
+    assert fitted_noise_sigma_px(track2, e2, 401) == pytest.approx(expected)
+    with pytest.raises(ValueError, match="one shape"):
+        fitted_noise_sigma_px(track2[:-1], e2, 401)
+
+
 def test_short_tracks_do_not_get_the_long_ones_rejected():
     from sfm.track_filters import inconsistent_tracks
 
