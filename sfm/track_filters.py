@@ -87,8 +87,10 @@ class TrackRejectionOptions:
     and BA runs again without them."""
 
     enabled: bool = True
-    #: a track is rejected when its chi-square p-value is below this
-    max_p_value: float = 1e-4
+    #: a track is rejected when its chi-square p-value is below this (1e-4 while the noise
+    #: level came out too low on short tracks; at the right level 1e-4 lets through the slow
+    #: movers of issue 3's eval clip 3: ATE 0.40 -> 4.90 %, back to 0.41 % at 1e-3)
+    max_p_value: float = 1e-3
     #: reject-and-re-run-BA passes
     num_passes: int = 2
     #: re-estimations of the noise level without the rejected tracks, per pass

@@ -105,8 +105,8 @@ def test_short_tracks_do_not_get_the_long_ones_rejected():
     track, e = _fitted_track_errors(rng, lengths, 1.0)
     rejected, sigma = inconsistent_tracks(track, e, len(lengths))
     assert sigma == pytest.approx(1.0, rel=0.05)
-    # at p < 1e-4 about none of the 600 long tracks; the per-observation sigma (0.66 px
-    # here) rejected 159 of them
+    # at p < 1e-3 about none of the 600 long tracks; the per-observation sigma (0.66 px
+    # here) rejected well over a hundred of them
     assert rejected[2400:].sum() <= 2
 
 
