@@ -1174,7 +1174,8 @@ def _check_principal_point(ba: BundleAdjustmentResult, obs: Observations, root: 
         return ba, ba_opts
     inl = obs.subset(ba.obs_inlier)
     err, _ = reprojection_errors(ba.R, ba.t, ba.camera.K, inl, ba.points, ba.camera.k1)
-    sigma = max(fitted_noise_sigma_px(inl.track, err, int(inl.track.max()) + 1),
+    # initial=-1: no inlier gives nan, as the per-observation estimate did, not a ValueError
+    sigma = max(fitted_noise_sigma_px(inl.track, err, int(inl.track.max(initial=-1)) + 1),
                 opts.track_rejection.min_sigma_px)
     data_only = replace(ba_opts, principal_point_prior=0.0, principal_point_prior_xy=None)
     try:
