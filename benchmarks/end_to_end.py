@@ -54,6 +54,7 @@ from benchmarks.common import (  # noqa: E402
     write_json,
 )
 from metrics.pose import MIN_REGISTERED_FRACTION, pose_metrics, trajectory_extent  # noqa: E402
+from runtime.feature_tracks import FeatureTrackOptions  # noqa: E402
 from sfm.tum import read_tum  # noqa: E402
 
 __all__ = [
@@ -95,6 +96,7 @@ OUR_VARIANTS: dict[str, dict[str, Any]] = {
     "depth": dict(_DATAP, depth="builtin", consistent_depth=False),
     "consistent_depth": dict(_DATAP, depth="builtin", consistent_depth=True),
     "no_still_test": dict(static_camera_test=None),  # the default without runtime.static_camera
+    "feature_tracks": dict(feature_tracks=FeatureTrackOptions()),  # the default + SIFT tracks
 }
 COLMAP_VARIANTS = ("colmap_global", "colmap_incremental")
 DEFAULT_VARIANTS = (*OUR_VARIANTS, *COLMAP_VARIANTS)

@@ -29,6 +29,7 @@ from tqdm import tqdm
 import sfm
 from sfm.parallel import default_workers
 
+from .feature_tracks import FeatureTracker, FeatureTrackOptions
 from .fusion import FusionOptions
 from .lk_backend import LkTracker
 from .lk_refine import RefineOptions
@@ -42,7 +43,7 @@ from .scene_fusion import (
 )
 from .sessions import ModelsMissingError, OnnxTracker
 from .static_camera import StaticCameraOptions, detect_static_camera
-from .streaming import StreamOptions, track_stream
+from .streaming import StreamOptions, StreamTracks, track_stream
 from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
 from .windows import image_to_model
 
@@ -58,6 +59,13 @@ LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long 
 #: where LK's tracks cost the SfM (KITTI 06 end to end: ATE 0.090 m at 480x145, 0.058 m at
 #: 795x240; docs/benchmarks.md, twenty-ninth and thirtieth sessions)
 LK_MIN_SHORT_SIDE = 240
+
+
+#: the track rejection's noise floor with feature tracks, pixels: its noise level is a
+#: median over tracks (one noise level for all); SIFT's subpixel tracks put it at 0.15 px
+#: beside LK's and the test then rejected 2,241 of 18,388 KITTI tracks, the LK ones
+#: (ATE 0.027 m against 0.023 m with this floor; docs/benchmarks.md, thirty-second session)
+FEATURE_MIN_SIGMA_PX = 1.0
 
 
 def lk_work_size(read_size: tuple[int, int]) -> tuple[int, int]:
@@ -97,6 +105,9 @@ class PipelineOptions:
     (`sfm.unexplained_tracks`: a mover the camera follows); None: the segmentation's
     labels are final. The SfM itself never sees the change; the labels written out, the
     preview and the fusion's dynamic masks do.
+    feature_tracks: add SIFT tracks (`runtime.feature_tracks`) to the tracker's, which
+    follow forward motion's near field where LK loses it (KITTI 06); None: off. The SfM's
+    track rejection then never takes the noise level below FEATURE_MIN_SIGMA_PX.
     """
 
     num_tracks: int = 768
@@ -115,6 +126,7 @@ class PipelineOptions:
     static_camera_test: StaticCameraOptions | None = StaticCameraOptions()
     refine: RefineOptions | None = RefineOptions()
     relabel: sfm.UnexplainedTrackOptions | None = sfm.UnexplainedTrackOptions()
+    feature_tracks: FeatureTrackOptions | None = None
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -167,6 +179,20 @@ def _as_frame_source(source, fps: float | None, stride: int, max_frames: int | N
         return np.ascontiguousarray(a)
 
     return (rgb(a) for a in arrays), len(arrays), float(fps or 30.0), (w, h), read_size, "frames"
+
+
+def _with_feature_tracks(stream: StreamTracks, tracks: np.ndarray, visible: np.ndarray
+                         ) -> StreamTracks:
+    """stream with feature tracks [M, T, 2] (its pixels) and visible [M, T] appended after
+    its own: visibility 0/1, dynamic probability 0 (the segmentation decides), query
+    frame the first visible one."""
+    return StreamTracks(
+        tracks=np.concatenate([stream.tracks, tracks.astype(np.float32)]),
+        visible=np.concatenate([stream.visible, visible]),
+        visibility=np.concatenate([stream.visibility, visible.astype(np.float32)]),
+        dynamic=np.concatenate([stream.dynamic, np.zeros(len(tracks), np.float32)]),
+        query_frame=np.concatenate([stream.query_frame,
+                                    visible.argmax(axis=1).astype(np.int64)]))
 
 
 def _focal_hypotheses_in(hypotheses: dict, scale: float) -> dict:
@@ -270,6 +296,8 @@ class Pipeline:
         store: dict[str, np.ndarray] = {}
         received = [0]
         preview: list[np.ndarray] = []
+        features = (FeatureTracker(opts.feature_tracks) if opts.feature_tracks is not None
+                    else None)
         bar = tqdm(total=T, desc="track", unit="frame", disable=not progress, leave=False)
 
         def on_frame(t: int, frame: np.ndarray, small: np.ndarray) -> None:
@@ -285,6 +313,8 @@ class Pipeline:
                                                interpolation=cv2.INTER_AREA)
             if t == T // 2:
                 preview.append(frame.copy())
+            if features is not None:
+                features.add(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))
             bar.update(1)
 
         start = time.perf_counter()
@@ -297,6 +327,10 @@ class Pipeline:
                                   refine=refine)
         finally:
             bar.close()
+        if features is not None:
+            feature_xy, feature_visible = features.tracks()
+            info["feature_tracks"] = int(len(feature_xy))
+            stream = _with_feature_tracks(stream, feature_xy, feature_visible)
         timings["track"] = time.perf_counter() - start
         if stream.tracks.shape[0] < 8:
             raise InputError(f"{name}: almost nothing to track ({stream.tracks.shape[0]} points "
@@ -442,8 +476,7 @@ class Pipeline:
         try:
             return sfm.reconstruct(stream.tracks, stream.visible, read_size,
                                    static_weight=weight, intrinsics=intrinsics,
-                                   options=sfm.PipelineOptions(workers=self._workers()),
-                                   progress=report)
+                                   options=self._sfm_options(), progress=report)
         except sfm.SfmInputError as err:
             raise InputError(f"cannot reconstruct this clip: {err}") from err
         except sfm.SfmError as err:
@@ -462,6 +495,16 @@ class Pipeline:
         return sfm.unexplained_tracks(stream.tracks, stream.visible, ~is_dynamic,
                                       rec.cam_from_world, rec.camera.K, rec.point_inlier,
                                       rec.camera.k1, opts)
+
+    def _sfm_options(self) -> sfm.PipelineOptions:
+        """The SfM's options: its defaults, this run's workers, and with feature tracks
+        the track rejection's noise floor (FEATURE_MIN_SIGMA_PX)."""
+        opts = sfm.PipelineOptions(workers=self._workers())
+        if self.options.feature_tracks is None:
+            return opts
+        rejection = replace(opts.track_rejection, min_sigma_px=max(
+            opts.track_rejection.min_sigma_px, FEATURE_MIN_SIGMA_PX))
+        return replace(opts, track_rejection=rejection)
 
     def _workers(self) -> int:
         """Processes for the parallel parts of the SfM and the fusion."""

@@ -71,3 +71,6 @@ def test_fusion_flags_reach_the_pipeline_options(monkeypatch):
     assert seen[1].fusion.max_static_frames == 0 and seen[1].fusion.photometric is not None
     assert seen[1].relabel is not None
     assert cli.main(["--demo", "--keep-labels"]) == 0 and seen[2].relabel is None
+    assert seen[1].feature_tracks is None
+    assert cli.main(["--demo", "--feature-tracks"]) == 0
+    assert seen[3].feature_tracks is not None

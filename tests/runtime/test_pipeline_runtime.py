@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+import sfm
 import synth
 from runtime.depth import NoDepth
 from runtime.pipeline import InputError, Pipeline, PipelineOptions
@@ -254,3 +255,23 @@ def test_the_classical_tracker_keeps_a_short_side_of_240(read_size, work_size):
     assert lk_work_size(read_size) == work_size
     tracker = Pipeline(PipelineOptions(tracker="lk")).tracker(read_size)
     assert tuple(tracker.input_size) == work_size
+
+
+def test_feature_tracks_join_the_trackers_and_floor_the_rejection_noise(easy_clip,
+                                                                         easy_result):
+    from runtime.feature_tracks import FeatureTrackOptions
+    from runtime.pipeline import FEATURE_MIN_SIGMA_PX
+
+    pipe = _lk_pipeline(feature_tracks=FeatureTrackOptions(), fuse=False)
+    res = pipe.run(easy_clip.frames, fps=easy_clip.fps, progress=False)
+    added = res.summary()["feature_tracks"]
+    assert added >= 50 and len(res.tracks) == len(easy_result.tracks) + added
+    # the tracker's own tracks come first, unchanged
+    n = len(easy_result.tracks)
+    assert np.array_equal(res.tracks[:n], easy_result.tracks)
+    assert res.status == "ok" and res.registered.mean() >= 0.9
+    feature_visible = res.visible[n:]
+    assert feature_visible.sum(axis=1).min() >= 2
+    assert np.array_equal(res.query_frame[n:], feature_visible.argmax(axis=1))
+    assert pipe._sfm_options().track_rejection.min_sigma_px == FEATURE_MIN_SIGMA_PX
+    assert _lk_pipeline()._sfm_options() == sfm.PipelineOptions(workers=_lk_pipeline()._workers())
