@@ -96,7 +96,10 @@ OUR_VARIANTS: dict[str, dict[str, Any]] = {
     "depth": dict(_DATAP, depth="builtin", consistent_depth=False),
     "consistent_depth": dict(_DATAP, depth="builtin", consistent_depth=True),
     "no_still_test": dict(static_camera_test=None),  # the default without runtime.static_camera
-    "feature_tracks": dict(feature_tracks=FeatureTrackOptions()),  # the default + SIFT tracks
+    # feature tracks (runtime.feature_tracks) on every clip / on none (default: where the
+    # tracker's tracks are short)
+    "feature_tracks": dict(feature_tracks=FeatureTrackOptions(min_short_fraction=0.0)),
+    "no_feature_tracks": dict(feature_tracks=None),
 }
 COLMAP_VARIANTS = ("colmap_global", "colmap_incremental")
 DEFAULT_VARIANTS = (*OUR_VARIANTS, *COLMAP_VARIANTS)

@@ -184,10 +184,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "the SfM, static-labelled tracks that no static point explains "
                              "under the reconstructed cameras, among others that move, are "
                              "labelled dynamic: a mover the camera follows)")
-    parser.add_argument("--feature-tracks", action="store_true",
+    parser.add_argument("--feature-tracks", default="auto", choices=("auto", "always", "off"),
                         help="add SIFT feature tracks to the tracker's: they follow the near "
-                             "field of forward motion (a car, walking ahead) that LK loses "
-                             "(KITTI 06: ATE 0.041 -> 0.023 m; slower)")
+                             "field of forward motion (driving, walking ahead) that LK loses. "
+                             "auto (default): when most of the tracker's tracks last two "
+                             "frames or fewer")
     parser.add_argument("--fast-fusion", action="store_true",
                         help="fuse the aligned depth as it is: no plane sweep against "
                              "neighbour frames (about 0.2-0.4 s a frame less; a less "
@@ -243,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
             **({"static_camera_test": None} if args.no_still_test else {}),
             **({"refine": None} if args.no_refine else {}),
             **({"relabel": None} if args.keep_labels else {}),
-            **({"feature_tracks": FeatureTrackOptions()} if args.feature_tracks else {}),
+            feature_tracks=None if args.feature_tracks == "off" else FeatureTrackOptions(
+                **({"min_short_fraction": 0.0} if args.feature_tracks == "always" else {})),
             fusion=FusionOptions(max_static_frames=args.max_static_frames,
                                  **({"photometric": None} if args.fast_fusion else {})))
         if args.demo:

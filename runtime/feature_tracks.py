@@ -12,6 +12,9 @@ of one frame (a chain through a wrong match) keeps neither there.
 
 Streaming: `FeatureTracker.add` takes one frame at a time and keeps the keypoints and
 descriptors of the last max_gap frames only, plus the positions and matches of all.
+The pipeline adds them only where its tracker's tracks are short (`min_short_fraction`):
+on the generated clips, whose LK tracks are long, they made the poses worse as often as
+better, in 1.4x the time.
 """
 
 from __future__ import annotations
@@ -37,12 +40,20 @@ class FeatureTrackOptions:
     ransac_px: float = 1.0  # the fundamental matrix's inlier threshold, detection pixels
     min_matches: int = 20  # a frame pair with fewer ratio-test matches adds none
     max_long_side: int = 1280  # frames are detected at most this large (SIFT's cost)
+    #: `runtime.pipeline` adds feature tracks only when at least this fraction of the
+    #: tracker's tracks are seen on two frames or fewer (0: always). Measured on the
+    #: default LK tracks: KITTI 06 0.56; the 20 generated and 14 other real clips 0.01-0.32
+    #: (docs/benchmarks.md, thirty-second session)
+    min_short_fraction: float = 0.45
 
     def __post_init__(self) -> None:
         if self.max_features < 8 or self.max_gap < 1 or self.min_matches < 8:
             raise ValueError("max_features and min_matches must be at least 8, max_gap at "
                              f"least 1: got {self.max_features}, {self.min_matches}, "
                              f"{self.max_gap}")
+        if not 0 <= self.min_short_fraction <= 1:
+            raise ValueError(f"min_short_fraction must be in [0, 1], got "
+                             f"{self.min_short_fraction}")
         if not 0 < self.ratio < 1 or not self.ransac_px > 0 or self.max_long_side < 64:
             raise ValueError(f"ratio must be in (0, 1), ransac_px positive, max_long_side at "
                              f"least 64: got {self.ratio}, {self.ransac_px}, "

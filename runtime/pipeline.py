@@ -105,9 +105,10 @@ class PipelineOptions:
     (`sfm.unexplained_tracks`: a mover the camera follows); None: the segmentation's
     labels are final. The SfM itself never sees the change; the labels written out, the
     preview and the fusion's dynamic masks do.
-    feature_tracks: add SIFT tracks (`runtime.feature_tracks`) to the tracker's, which
-    follow forward motion's near field where LK loses it (KITTI 06); None: off. The SfM's
-    track rejection then never takes the noise level below FEATURE_MIN_SIGMA_PX.
+    feature_tracks: add SIFT tracks (`runtime.feature_tracks`, on the work frames) to the
+    tracker's where its tracks are short (`wants_feature_tracks`): they follow forward
+    motion's near field where LK loses it (KITTI 06); None: never. When they are added,
+    the SfM's track rejection never takes the noise level below FEATURE_MIN_SIGMA_PX.
     """
 
     num_tracks: int = 768
@@ -126,7 +127,7 @@ class PipelineOptions:
     static_camera_test: StaticCameraOptions | None = StaticCameraOptions()
     refine: RefineOptions | None = RefineOptions()
     relabel: sfm.UnexplainedTrackOptions | None = sfm.UnexplainedTrackOptions()
-    feature_tracks: FeatureTrackOptions | None = None
+    feature_tracks: FeatureTrackOptions | None = FeatureTrackOptions()
 
     def __post_init__(self) -> None:
         if self.tracker not in TRACKERS:
@@ -179,6 +180,28 @@ def _as_frame_source(source, fps: float | None, stride: int, max_frames: int | N
         return np.ascontiguousarray(a)
 
     return (rgb(a) for a in arrays), len(arrays), float(fps or 30.0), (w, h), read_size, "frames"
+
+
+def wants_feature_tracks(visible: np.ndarray, options: FeatureTrackOptions | None) -> bool:
+    """Whether to add feature tracks to tracks whose visibility is visible [N, T]: options
+    None: never; else when at least options.min_short_fraction of them (0: always) are
+    seen on two frames or fewer, the tracker losing the scene as soon as it finds it."""
+    if options is None:
+        return False
+    if options.min_short_fraction <= 0:
+        return True
+    seen = visible.sum(axis=1)
+    return bool(len(seen)) and float(np.mean(seen <= 2)) >= options.min_short_fraction
+
+
+def feature_tracks_of(frames: np.ndarray, options: FeatureTrackOptions
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Feature tracks ([M, T, 2] pixels of frames, visible [M, T]) of frames [T, h, w, 3]
+    uint8 RGB."""
+    tracker = FeatureTracker(options)
+    for frame in frames:
+        tracker.add(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))
+    return tracker.tracks()
 
 
 def _with_feature_tracks(stream: StreamTracks, tracks: np.ndarray, visible: np.ndarray
@@ -296,8 +319,6 @@ class Pipeline:
         store: dict[str, np.ndarray] = {}
         received = [0]
         preview: list[np.ndarray] = []
-        features = (FeatureTracker(opts.feature_tracks) if opts.feature_tracks is not None
-                    else None)
         bar = tqdm(total=T, desc="track", unit="frame", disable=not progress, leave=False)
 
         def on_frame(t: int, frame: np.ndarray, small: np.ndarray) -> None:
@@ -313,8 +334,6 @@ class Pipeline:
                                                interpolation=cv2.INTER_AREA)
             if t == T // 2:
                 preview.append(frame.copy())
-            if features is not None:
-                features.add(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))
             bar.update(1)
 
         start = time.perf_counter()
@@ -327,16 +346,18 @@ class Pipeline:
                                   refine=refine)
         finally:
             bar.close()
-        if features is not None:
-            feature_xy, feature_visible = features.tracks()
-            info["feature_tracks"] = int(len(feature_xy))
-            stream = _with_feature_tracks(stream, feature_xy, feature_visible)
-        timings["track"] = time.perf_counter() - start
         if stream.tracks.shape[0] < 8:
             raise InputError(f"{name}: almost nothing to track ({stream.tracks.shape[0]} points "
                              "found): the frames look untextured or blank")
         n = received[0]
         work = store["work"][:n]  # [T, h, w, 3]
+        info["feature_tracks"] = 0
+        if wants_feature_tracks(stream.visible, opts.feature_tracks):
+            feature_xy, feature_visible = feature_tracks_of(work, opts.feature_tracks)
+            stream = _with_feature_tracks(stream, _scale_xy(feature_xy, work_size, read_size),
+                                          feature_visible)
+            info["feature_tracks"] = int(len(feature_xy))
+        timings["track"] = time.perf_counter() - start
         # float16 as stored: a float32 copy of 1,000 frames of 480x360 held through the SfM
         # is 0.7 GB; fusion reads one frame at a time
         depth_maps = store.pop("depth")[:n] if "depth" in store else None
@@ -349,7 +370,8 @@ class Pipeline:
         is_dynamic = dyn_prob >= opts.dynamic_threshold
 
         start = time.perf_counter()
-        rec = self._sfm(stream, is_dynamic, dyn_prob, read_size, input_size, progress)
+        rec = self._sfm(stream, is_dynamic, dyn_prob, read_size, input_size, progress,
+                        noise_floor=info["feature_tracks"] > 0)
         timings["sfm"] = time.perf_counter() - start
         start = time.perf_counter()
         moving = self._moving_after_sfm(stream, is_dynamic, rec)
@@ -450,8 +472,9 @@ class Pipeline:
 
     def _sfm(self, stream, is_dynamic: np.ndarray, dyn_prob: np.ndarray,
              read_size: tuple[int, int], input_size: tuple[int, int],
-             progress: bool) -> sfm.Reconstruction:
-        """Global SfM on the tracks labelled static, in the pixels frames were read at."""
+             progress: bool, noise_floor: bool = False) -> sfm.Reconstruction:
+        """Global SfM on the tracks labelled static, in the pixels frames were read at
+        (noise_floor: see `_sfm_options`)."""
         intrinsics = self.options.intrinsics
         if intrinsics is not None:
             intrinsics = _scale_intrinsics(intrinsics, input_size, read_size)
@@ -476,7 +499,7 @@ class Pipeline:
         try:
             return sfm.reconstruct(stream.tracks, stream.visible, read_size,
                                    static_weight=weight, intrinsics=intrinsics,
-                                   options=self._sfm_options(), progress=report)
+                                   options=self._sfm_options(noise_floor), progress=report)
         except sfm.SfmInputError as err:
             raise InputError(f"cannot reconstruct this clip: {err}") from err
         except sfm.SfmError as err:
@@ -496,11 +519,11 @@ class Pipeline:
                                       rec.cam_from_world, rec.camera.K, rec.point_inlier,
                                       rec.camera.k1, opts)
 
-    def _sfm_options(self) -> sfm.PipelineOptions:
-        """The SfM's options: its defaults, this run's workers, and with feature tracks
-        the track rejection's noise floor (FEATURE_MIN_SIGMA_PX)."""
+    def _sfm_options(self, noise_floor: bool = False) -> sfm.PipelineOptions:
+        """The SfM's options: its defaults, this run's workers, and with noise_floor (the
+        run added feature tracks) the track rejection's FEATURE_MIN_SIGMA_PX."""
         opts = sfm.PipelineOptions(workers=self._workers())
-        if self.options.feature_tracks is None:
+        if not noise_floor:
             return opts
         rejection = replace(opts.track_rejection, min_sigma_px=max(
             opts.track_rejection.min_sigma_px, FEATURE_MIN_SIGMA_PX))

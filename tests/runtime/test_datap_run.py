@@ -71,6 +71,7 @@ def test_fusion_flags_reach_the_pipeline_options(monkeypatch):
     assert seen[1].fusion.max_static_frames == 0 and seen[1].fusion.photometric is not None
     assert seen[1].relabel is not None
     assert cli.main(["--demo", "--keep-labels"]) == 0 and seen[2].relabel is None
-    assert seen[1].feature_tracks is None
-    assert cli.main(["--demo", "--feature-tracks"]) == 0
-    assert seen[3].feature_tracks is not None
+    assert seen[1].feature_tracks.min_short_fraction > 0  # auto
+    assert cli.main(["--demo", "--feature-tracks", "always"]) == 0
+    assert seen[3].feature_tracks.min_short_fraction == 0
+    assert cli.main(["--demo", "--feature-tracks", "off"]) == 0 and seen[4].feature_tracks is None

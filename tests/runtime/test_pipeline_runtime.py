@@ -262,7 +262,8 @@ def test_feature_tracks_join_the_trackers_and_floor_the_rejection_noise(easy_cli
     from runtime.feature_tracks import FeatureTrackOptions
     from runtime.pipeline import FEATURE_MIN_SIGMA_PX
 
-    pipe = _lk_pipeline(feature_tracks=FeatureTrackOptions(), fuse=False)
+    assert easy_result.summary()["feature_tracks"] == 0  # its LK tracks are long: none added
+    pipe = _lk_pipeline(feature_tracks=FeatureTrackOptions(min_short_fraction=0.0), fuse=False)
     res = pipe.run(easy_clip.frames, fps=easy_clip.fps, progress=False)
     added = res.summary()["feature_tracks"]
     assert added >= 50 and len(res.tracks) == len(easy_result.tracks) + added
@@ -273,5 +274,20 @@ def test_feature_tracks_join_the_trackers_and_floor_the_rejection_noise(easy_cli
     feature_visible = res.visible[n:]
     assert feature_visible.sum(axis=1).min() >= 2
     assert np.array_equal(res.query_frame[n:], feature_visible.argmax(axis=1))
-    assert pipe._sfm_options().track_rejection.min_sigma_px == FEATURE_MIN_SIGMA_PX
-    assert _lk_pipeline()._sfm_options() == sfm.PipelineOptions(workers=_lk_pipeline()._workers())
+    assert pipe._sfm_options(noise_floor=True).track_rejection.min_sigma_px == FEATURE_MIN_SIGMA_PX
+    assert pipe._sfm_options() == sfm.PipelineOptions(workers=pipe._workers())
+
+
+def test_feature_tracks_are_wanted_where_the_tracks_are_short():
+    from runtime.feature_tracks import FeatureTrackOptions
+    from runtime.pipeline import wants_feature_tracks
+
+    visible = np.zeros((10, 20), bool)
+    visible[:, :10] = True  # ten 10-frame tracks
+    visible[:4, 2:] = False  # four of them 2 frames long: 40 %
+    auto = FeatureTrackOptions(min_short_fraction=0.45)
+    assert not wants_feature_tracks(visible, auto)
+    visible[4, 2:] = False  # 50 %
+    assert wants_feature_tracks(visible, auto)
+    assert wants_feature_tracks(np.ones((3, 5), bool), FeatureTrackOptions(min_short_fraction=0))
+    assert not wants_feature_tracks(visible, None)
