@@ -380,7 +380,8 @@ def _pipeline_options(variant: str, threads: int | None):
 def save_tracks(path: Path, result, clip: ClipInput) -> None:
     """The SfM's inputs of one run (tracks, visibility, the segmentation's dynamic
     probabilities and decisions, before the SfM's relabel; image size, fps, the GT
-    trajectory's path) for `benchmarks/sfm_saved_tracks.py`."""
+    trajectory's path; how many feature tracks were added) for
+    `benchmarks/sfm_saved_tracks.py`."""
     path.parent.mkdir(parents=True, exist_ok=True)
     moved = _moved(result.moving_after_sfm, len(result.is_dynamic))
     dynamic = (result.dynamic if result.segmentation_dynamic is None
@@ -390,7 +391,8 @@ def save_tracks(path: Path, result, clip: ClipInput) -> None:
                         dynamic=dynamic, is_dynamic=result.is_dynamic & ~moved,
                         image_size=np.array(result.image_size), fps=result.fps,
                         gt_tum=str(Path(clip.gt_tum).resolve()) if clip.gt_tum is not None else "",
-                        clip=clip.name, group=clip.group)
+                        clip=clip.name, group=clip.group,
+                        feature_tracks=int(result.info.get("feature_tracks", 0)))
     tmp.replace(path)
 
 

@@ -45,7 +45,7 @@ from benchmarks.common import (  # noqa: E402
 )
 from benchmarks.end_to_end import pose_row  # noqa: E402
 from metrics.pose import MIN_REGISTERED_FRACTION  # noqa: E402
-from runtime.pipeline import sfm_static_weight  # noqa: E402
+from runtime.pipeline import sfm_static_weight, with_feature_track_settings  # noqa: E402
 from sfm.pipeline import PipelineOptions  # noqa: E402
 from sfm.tum import read_tum  # noqa: E402
 
@@ -64,6 +64,8 @@ def load_saved(path: Path) -> dict[str, Any]:
         saved = {k: data[k] for k in data.files}
     for key in ("fps", "gt_tum", "clip", "group"):
         saved[key] = saved[key].item()
+    # files saved before the thirty-second session have no feature tracks
+    saved["feature_tracks"] = int(saved["feature_tracks"]) if "feature_tracks" in saved else 0
     saved["image_size"] = tuple(int(v) for v in saved["image_size"])
     return saved
 
@@ -73,6 +75,8 @@ def run_saved(saved: dict[str, Any], options: PipelineOptions) -> dict[str, Any]
     import sfm
 
     weight = sfm_static_weight(saved["is_dynamic"], saved["dynamic"])
+    if saved["feature_tracks"]:  # as the run's SfM had it
+        options = with_feature_track_settings(options)
     row: dict[str, Any] = dict(clip=saved["clip"], group=saved["group"])
     start = time.perf_counter()
     try:

@@ -48,7 +48,7 @@ from .video import MIN_FRAMES, InputError, fit_long_side, open_frames
 from .windows import image_to_model
 
 __all__ = ["Pipeline", "PipelineOptions", "SEGMENTATION_MODES", "TRACKERS", "InputError",
-           "sfm_static_weight"]
+           "sfm_static_weight", "wants_feature_tracks", "with_feature_track_settings"]
 
 log = logging.getLogger(__name__)
 
@@ -61,10 +61,11 @@ LK_LONG_SIDE = 480  # the classical tracker works on frames shrunk to this long 
 LK_MIN_SHORT_SIDE = 240
 
 
-#: the track rejection's noise floor with feature tracks, pixels: its noise level is a
-#: median over tracks (one noise level for all); SIFT's subpixel tracks put it at 0.15 px
-#: beside LK's and the test then rejected 2,241 of 18,388 KITTI tracks, the LK ones
-#: (ATE 0.027 m against 0.023 m with this floor; docs/benchmarks.md, thirty-second session)
+#: the track rejection's noise floor with feature tracks (`with_feature_track_settings`),
+#: pixels: its noise level is a median over tracks (one noise level for all); SIFT's
+#: subpixel tracks put it at 0.15 px beside LK's and the test then rejected 2,241 of 18,388
+#: KITTI tracks, the LK ones (ATE 0.027 m against 0.023 m with this floor;
+#: docs/benchmarks.md, thirty-second session)
 FEATURE_MIN_SIGMA_PX = 1.0
 
 
@@ -108,7 +109,7 @@ class PipelineOptions:
     feature_tracks: add SIFT tracks (`runtime.feature_tracks`, on the work frames) to the
     tracker's where its tracks are short (`wants_feature_tracks`): they follow forward
     motion's near field where LK loses it (KITTI 06); None: never. When they are added,
-    the SfM's track rejection never takes the noise level below FEATURE_MIN_SIGMA_PX.
+    the SfM runs as `with_feature_track_settings` says.
     """
 
     num_tracks: int = 768
@@ -180,6 +181,20 @@ def _as_frame_source(source, fps: float | None, stride: int, max_frames: int | N
         return np.ascontiguousarray(a)
 
     return (rgb(a) for a in arrays), len(arrays), float(fps or 30.0), (w, h), read_size, "frames"
+
+
+def with_feature_track_settings(opts: sfm.PipelineOptions) -> sfm.PipelineOptions:
+    """opts for the SfM of tracks that feature tracks were added to: the track rejection's
+    noise level never below FEATURE_MIN_SIGMA_PX, and the principal point held at the
+    image centre. Feature tracks are added where the tracker's tracks are short, forward
+    motion mostly; there a principal point offset and a pitch or yaw of every camera look
+    alike, and on KITTI 06 a free cy went 26 px from the truth (183 -> 158 px), pitching
+    every camera by 2 deg: ATE 0.0191 m, RPE 0.050 m; held: 0.0179 m, RPE 0.020 m
+    (COLMAP, which holds it too: 0.0180 m, 0.022 m)."""
+    rejection = opts.track_rejection
+    floor = max(rejection.min_sigma_px, FEATURE_MIN_SIGMA_PX)
+    return replace(opts, track_rejection=replace(rejection, min_sigma_px=floor),
+                   refine_principal_point=False)
 
 
 def wants_feature_tracks(visible: np.ndarray, options: FeatureTrackOptions | None) -> bool:
@@ -371,7 +386,7 @@ class Pipeline:
 
         start = time.perf_counter()
         rec = self._sfm(stream, is_dynamic, dyn_prob, read_size, input_size, progress,
-                        noise_floor=info["feature_tracks"] > 0)
+                        feature_tracks=info["feature_tracks"] > 0)
         timings["sfm"] = time.perf_counter() - start
         start = time.perf_counter()
         moving = self._moving_after_sfm(stream, is_dynamic, rec)
@@ -472,9 +487,9 @@ class Pipeline:
 
     def _sfm(self, stream, is_dynamic: np.ndarray, dyn_prob: np.ndarray,
              read_size: tuple[int, int], input_size: tuple[int, int],
-             progress: bool, noise_floor: bool = False) -> sfm.Reconstruction:
+             progress: bool, feature_tracks: bool = False) -> sfm.Reconstruction:
         """Global SfM on the tracks labelled static, in the pixels frames were read at
-        (noise_floor: see `_sfm_options`)."""
+        (feature_tracks: see `_sfm_options`)."""
         intrinsics = self.options.intrinsics
         if intrinsics is not None:
             intrinsics = _scale_intrinsics(intrinsics, input_size, read_size)
@@ -499,7 +514,7 @@ class Pipeline:
         try:
             return sfm.reconstruct(stream.tracks, stream.visible, read_size,
                                    static_weight=weight, intrinsics=intrinsics,
-                                   options=self._sfm_options(noise_floor), progress=report)
+                                   options=self._sfm_options(feature_tracks), progress=report)
         except sfm.SfmInputError as err:
             raise InputError(f"cannot reconstruct this clip: {err}") from err
         except sfm.SfmError as err:
@@ -519,15 +534,11 @@ class Pipeline:
                                       rec.cam_from_world, rec.camera.K, rec.point_inlier,
                                       rec.camera.k1, opts)
 
-    def _sfm_options(self, noise_floor: bool = False) -> sfm.PipelineOptions:
-        """The SfM's options: its defaults, this run's workers, and with noise_floor (the
-        run added feature tracks) the track rejection's FEATURE_MIN_SIGMA_PX."""
+    def _sfm_options(self, feature_tracks: bool = False) -> sfm.PipelineOptions:
+        """The SfM's options: its defaults and this run's workers; with feature_tracks (the
+        run added feature tracks) as `with_feature_track_settings` changes them."""
         opts = sfm.PipelineOptions(workers=self._workers())
-        if not noise_floor:
-            return opts
-        rejection = replace(opts.track_rejection, min_sigma_px=max(
-            opts.track_rejection.min_sigma_px, FEATURE_MIN_SIGMA_PX))
-        return replace(opts, track_rejection=rejection)
+        return with_feature_track_settings(opts) if feature_tracks else opts
 
     def _workers(self) -> int:
         """Processes for the parallel parts of the SfM and the fusion."""

@@ -48,13 +48,15 @@ def test_a_saved_clip_is_reconstructed_and_scored(tmp_path):
     result = SimpleNamespace(tracks=clip.tracks.astype(np.float32), visible=clip.visible,
                              dynamic=np.where(moved, 1.0, seg).astype(np.float32),
                              is_dynamic=moved.copy(), moving_after_sfm=moved,
-                             segmentation_dynamic=seg, image_size=(320, 240), fps=24.0)
+                             segmentation_dynamic=seg, image_size=(320, 240), fps=24.0,
+                             info={"feature_tracks": 0})
     saved = tmp_path / "tracks" / "synthetic_default.npz"
     save_tracks(saved, result, _Clip("synthetic", "static", gt))
     loaded = load_saved(saved)
     assert loaded["image_size"] == (320, 240)
     assert not loaded["is_dynamic"].any()
     np.testing.assert_array_equal(loaded["dynamic"], seg)
+    assert loaded["feature_tracks"] == 0
     out = tmp_path / "out.json"
     assert main([str(saved.parent), "--json", str(out)]) == 0
     report = json.loads(out.read_text())
@@ -64,6 +66,27 @@ def test_a_saved_clip_is_reconstructed_and_scored(tmp_path):
     assert row["retry"] == "-"  # a clean run is not tried again
     assert report["totals"]["clips"] == 1 and report["totals"]["failures"] == 0
     assert main([str(tmp_path / "empty")]) == 2  # nothing saved there: one clear error
+
+
+def test_the_replay_gives_feature_tracks_the_runs_sfm_settings(monkeypatch):
+    import sfm
+    from benchmarks.sfm_saved_tracks import run_saved
+
+    seen = []
+
+    def fake_reconstruct(*args, options, **kwargs):
+        seen.append(options)
+        raise sfm.SfmError("stop here")
+
+    monkeypatch.setattr(sfm, "reconstruct", fake_reconstruct)
+    saved = dict(tracks=np.zeros((3, 4, 2)), visible=np.ones((3, 4), bool),
+                 is_dynamic=np.zeros(3, bool), dynamic=np.zeros(3), image_size=(320, 240),
+                 clip="c", group="g", fps=10.0, gt_tum="")
+    for added in (0, 7):
+        row = run_saved(dict(saved, feature_tracks=added), PipelineOptions())
+        assert row["failed"]
+    assert seen[0] == PipelineOptions()
+    assert not seen[1].refine_principal_point and seen[1].track_rejection.min_sigma_px >= 1.0
 
 
 def test_the_retry_column_says_whether_a_second_run_was_kept():

@@ -257,7 +257,7 @@ def test_the_classical_tracker_keeps_a_short_side_of_240(read_size, work_size):
     assert tuple(tracker.input_size) == work_size
 
 
-def test_feature_tracks_join_the_trackers_and_floor_the_rejection_noise(easy_clip,
+def test_feature_tracks_join_the_trackers_and_change_the_sfm(easy_clip,
                                                                          easy_result):
     from runtime.feature_tracks import FeatureTrackOptions
     from runtime.pipeline import FEATURE_MIN_SIGMA_PX
@@ -274,7 +274,9 @@ def test_feature_tracks_join_the_trackers_and_floor_the_rejection_noise(easy_cli
     feature_visible = res.visible[n:]
     assert feature_visible.sum(axis=1).min() >= 2
     assert np.array_equal(res.query_frame[n:], feature_visible.argmax(axis=1))
-    assert pipe._sfm_options(noise_floor=True).track_rejection.min_sigma_px == FEATURE_MIN_SIGMA_PX
+    with_features = pipe._sfm_options(feature_tracks=True)
+    assert with_features.track_rejection.min_sigma_px == FEATURE_MIN_SIGMA_PX
+    assert not with_features.refine_principal_point
     assert pipe._sfm_options() == sfm.PipelineOptions(workers=pipe._workers())
 
 
