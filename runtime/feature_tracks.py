@@ -40,6 +40,7 @@ class FeatureTrackOptions:
     ransac_px: float = 1.0  # the fundamental matrix's inlier threshold, detection pixels
     min_matches: int = 20  # a frame pair with fewer ratio-test matches adds none
     max_long_side: int = 1280  # frames are detected at most this large (SIFT's cost)
+    max_tracks: int = 20_000  # the longest tracks kept (memory: [N, T, 2] on a long clip)
     #: `runtime.pipeline` adds feature tracks only when at least this fraction of the
     #: tracker's tracks are seen on two frames or fewer (0: always). Measured on the
     #: default LK tracks: KITTI 06 0.56; the 20 generated and 14 other real clips 0.01-0.32
@@ -47,6 +48,8 @@ class FeatureTrackOptions:
     min_short_fraction: float = 0.45
 
     def __post_init__(self) -> None:
+        if self.max_tracks < 1:
+            raise ValueError(f"max_tracks must be positive, got {self.max_tracks}")
         if self.max_features < 8 or self.max_gap < 1 or self.min_matches < 8:
             raise ValueError("max_features and min_matches must be at least 8, max_gap at "
                              f"least 1: got {self.max_features}, {self.min_matches}, "
@@ -122,27 +125,36 @@ class FeatureTracker:
         frame_of = np.repeat(np.arange(len(self._xy)), [len(p) for p in self._xy])
         xy = np.concatenate(self._xy) if self._xy else np.zeros((0, 2))
         edges = np.concatenate(self._edges) if self._edges else np.zeros((0, 2), np.int64)
-        return chain_matches(xy, frame_of, edges, len(self._xy))
+        return chain_matches(xy, frame_of, edges, len(self._xy), self.options.max_tracks)
 
 
 def chain_matches(xy: np.ndarray, frame_of: np.ndarray, edges: np.ndarray,
-                  num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+                  num_frames: int, max_tracks: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Tracks from matched keypoints: xy [K, 2] pixels and frame_of [K] of every keypoint,
     edges [E, 2] keypoint pairs matched. Returns (tracks [N, T, 2] float32, visible
-    [N, T]): one track per connected component seen on two frames or more; a frame where a
-    component holds two keypoints is not visible in it."""
+    [N, T]): one track per connected component seen on two frames or more, the longest
+    max_tracks of them when given (ties: the earlier component); a frame where a component
+    holds two keypoints is not visible in it. Memory O(K + N T): the (component, frame)
+    counts are kept per keypoint, not as a [components, T] table (a 1,000-frame clip has
+    about a million components)."""
     K = len(xy)
     if K == 0 or len(edges) == 0:
         return np.zeros((0, num_frames, 2), np.float32), np.zeros((0, num_frames), bool)
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(K, K))
     _, label = connected_components(graph, directed=False)
-    count = np.zeros((label.max() + 1, num_frames), np.int64)
-    np.add.at(count, (label, frame_of), 1)
-    keep = (count == 1).sum(axis=1) >= 2
-    row = np.cumsum(keep) - 1  # component -> track row
-    mine = keep[label] & (count[label, frame_of] == 1)
-    tracks = np.zeros((int(keep.sum()), num_frames, 2), np.float32)
-    visible = np.zeros((int(keep.sum()), num_frames), bool)
+    key = label.astype(np.int64) * num_frames + frame_of
+    _, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    alone = count[inverse.reshape(-1)] == 1  # the only keypoint of its component there
+    seen = np.bincount(label[alone], minlength=label.max() + 1)  # frames per component
+    kept = np.flatnonzero(seen >= 2)
+    if max_tracks is not None and len(kept) > max_tracks:
+        kept = np.sort(kept[np.argsort(-seen[kept], kind="stable")[:max_tracks]])
+    row = np.full(label.max() + 1, -1, np.int64)  # component -> track row
+    row[kept] = np.arange(len(kept))
+    mine = alone & (row[label] >= 0)
+    tracks = np.zeros((len(kept), num_frames, 2), np.float32)
+    visible = np.zeros((len(kept), num_frames), bool)
     tracks[row[label[mine]], frame_of[mine]] = xy[mine]
     visible[row[label[mine]], frame_of[mine]] = True
     return tracks, visible

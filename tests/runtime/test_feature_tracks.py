@@ -2,6 +2,8 @@
 through a shift and through a zoom (the scale change LK cannot follow), and the chaining
 rules on hand-made matches."""
 
+import tracemalloc
+
 import cv2
 import numpy as np
 import pytest
@@ -97,6 +99,8 @@ def test_chain_matches_joins_components_and_drops_conflicts():
     assert visible.tolist() == [[True, True, True, False], [True, True, True, True]]
     assert np.array_equal(tracks[0, :3], xy[[0, 2, 4]])
     assert np.array_equal(tracks[1], xy[[1, 3, 5, 6]])
+    longest, _ = chain_matches(xy, frame_of, edges, 4, max_tracks=1)  # the 4-frame one
+    assert len(longest) == 1 and np.array_equal(longest[0], xy[[1, 3, 5, 6]])
     # a second keypoint of frame 2 matched into b-d-f-g: neither f nor it is kept there
     xy8 = np.vstack([xy, [[99.0, 99.0]]])
     tracks, visible = chain_matches(xy8, np.append(frame_of, 2), np.vstack([edges, [[3, 7]]]), 4)
@@ -119,3 +123,22 @@ def test_frames_without_keypoints_and_bad_options():
         FeatureTrackOptions(ratio=1.5)
     with pytest.raises(ValueError, match="max_gap"):
         FeatureTrackOptions(max_gap=0)
+    with pytest.raises(ValueError, match="max_tracks"):
+        FeatureTrackOptions(max_tracks=0)
+
+
+def test_chain_matches_on_a_long_clip_needs_no_component_by_frame_table():
+    # 300,000 keypoints over 1,000 frames, almost all unmatched: a [components, frames]
+    # count table would take 2.4 GB; two tracks come out
+    K, T = 300_000, 1000
+    frame_of = np.arange(K) % T
+    xy = np.zeros((K, 2))
+    edges = np.array([[0, 1], [1, 2], [5, 6]])  # frames 0-1-2 and 5-6
+    tracemalloc.start()  # numpy reports its buffers to tracemalloc
+    try:
+        tracks, visible = chain_matches(xy, frame_of, edges, T)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert visible.shape == (2, T) and visible.sum(axis=1).tolist() == [3, 2]
+    assert peak < 200e6  # the table would be 2.4 GB
