@@ -115,16 +115,17 @@ def test_chain_matches_joins_components_and_drops_conflicts():
     assert tracks.shape == (0, 4, 2) and visible.shape == (0, 4)
 
 
-def test_frames_without_keypoints_and_bad_options():
+def test_frames_without_keypoints_give_no_tracks():
     blank = [np.full((240, 320), 128, np.uint8)] * 3
     tracks, visible = _tracks_of(blank)
     assert tracks.shape == (0, 3, 2) and visible.shape == (0, 3)
-    with pytest.raises(ValueError, match="ratio"):
-        FeatureTrackOptions(ratio=1.5)
-    with pytest.raises(ValueError, match="max_gap"):
-        FeatureTrackOptions(max_gap=0)
-    with pytest.raises(ValueError, match="max_tracks"):
-        FeatureTrackOptions(max_tracks=0)
+
+
+@pytest.mark.parametrize("field, value", [("ratio", 1.5), ("max_gap", 0), ("max_tracks", 0),
+                                          ("min_short_fraction", 1.5)])
+def test_bad_options_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        FeatureTrackOptions(**{field: value})
 
 
 def test_chain_matches_on_a_long_clip_needs_no_component_by_frame_table():
