@@ -244,8 +244,9 @@ def main(argv: list[str] | None = None) -> int:
             **({"static_camera_test": None} if args.no_still_test else {}),
             **({"refine": None} if args.no_refine else {}),
             **({"relabel": None} if args.keep_labels else {}),
-            feature_tracks=None if args.feature_tracks == "off" else FeatureTrackOptions(
-                **({"min_short_fraction": 0.0} if args.feature_tracks == "always" else {})),
+            feature_tracks={"auto": FeatureTrackOptions(), "off": None,
+                            "always": FeatureTrackOptions(min_short_fraction=0.0)
+                            }[args.feature_tracks],
             fusion=FusionOptions(max_static_frames=args.max_static_frames,
                                  **({"photometric": None} if args.fast_fusion else {})))
         if args.demo:
